@@ -48,6 +48,183 @@ _CAN_WARN = const(0x2000A)   # F_SEND_FAIL | F_TPDO_MISSING | F_RX_BACKLOG
 _STP_DRV = const(0x0507)     # F_RESET | F_DRIVER_ERROR | F_OT | F_NO_RESPONSE | F_INIT_FAILED
 _SD_BAD = const(0x000F)      # F_WRITE_ERROR | F_FULL | F_READ_ERROR | F_OVERFLOW
 
+KNEE_REST_POLL_TICKS = const(4)   # a resting clutch is polled at 250 Hz (moving: 1 kHz)
+_KNEE_HALF = const(2)             # KNEE_REST_POLL_TICKS // 2: the right leg's slot
+
+# Local copies of the other modules' constants used by the tick side: on MicroPython a
+# const() is folded into the bytecode, a module attribute costs two dictionary lookups per use
+# (docs/performance.md §6).  _check_copies() proves at import that they match their modules.
+_BAT_F_ALARM = const(16)
+_BAT_F_LINK_BAD = const(9)
+_CAN_F_BUS_OFF = const(1)
+_CAN_PS_OPERATION_ENABLED = const(4)
+_CAN_STALE_MS = const(5)
+_FB_CUE_FAULT = const(8)
+_FB_CUE_STATE_ACTIVE = const(3)
+_FB_CUE_STATE_STATIC = const(4)
+_IMU_F_NOT_READY = const(1)
+_IMU_F_STALE = const(8)
+_L_M_BATTERY_PCT = const(13)
+_L_M_BATT_TEMP = const(15)
+_L_M_DRV_POS_L = const(7)
+_L_M_DRV_POS_R = const(8)
+_L_M_DRV_TQ_L = const(9)
+_L_M_DRV_TQ_R = const(10)
+_L_M_HIP_L = const(0)
+_L_M_HIP_R = const(1)
+_L_M_HIP_VEL_L = const(5)
+_L_M_HIP_VEL_R = const(6)
+_L_M_KNEE_L = const(2)
+_L_M_KNEE_LOCKED = const(11)
+_L_M_KNEE_R = const(3)
+_L_M_PITCH = const(4)
+_L_M_SENSOR_FLAGS = const(12)
+_L_M_TICK_US = const(14)
+_L_O_CUE = const(7)
+_L_O_KNEE_CMD = const(4)
+_L_O_REF_L = const(2)
+_L_O_REF_R = const(3)
+_L_O_STATE = const(5)
+_L_O_TAU_L = const(0)
+_L_O_TAU_R = const(1)
+_SD_I_BUTTONS = const(22)
+_SD_I_DRIVE_POS_L = const(15)
+_SD_I_DRIVE_POS_R = const(16)
+_SD_I_DRIVE_TORQUE_L = const(19)
+_SD_I_DRIVE_TORQUE_R = const(20)
+_SD_I_DRIVE_VEL_L = const(17)
+_SD_I_DRIVE_VEL_R = const(18)
+_SD_I_EVENT = const(23)
+_SD_I_FAULTS = const(24)
+_SD_I_HIP_L = const(6)
+_SD_I_HIP_R = const(7)
+_SD_I_HIP_REF_L = const(11)
+_SD_I_HIP_REF_R = const(12)
+_SD_I_KNEE_L = const(8)
+_SD_I_KNEE_LOCK_L = const(4)
+_SD_I_KNEE_LOCK_R = const(5)
+_SD_I_KNEE_R = const(9)
+_SD_I_PARAM_SEQ = const(25)
+_SD_I_PITCH = const(10)
+_SD_I_STATE = const(2)
+_SD_I_SWING = const(3)
+_SD_I_TICK = const(0)
+_SD_I_TICK_US = const(21)
+_SD_I_TIME_MS = const(1)
+_SD_I_TORQUE_CMD_L = const(13)
+_SD_I_TORQUE_CMD_R = const(14)
+_STP_F_OTPW = const(8)
+_STP_LOCKED = const(2)
+_STP_LOCKING = const(1)
+_STP_LOCK_FAULT = const(4)
+_STP_UNLOCKING = const(3)
+_STP_UNLOCKED = const(0)
+_SV_SF_BATT_ALARM = const(0x400000)
+_SV_SF_BATT_LINK = const(0x200000)
+_SV_SF_BUS_OFF = const(0x800)
+_SV_SF_CAN_WARN = const(0x1000)
+_SV_SF_DRIVE_FAULT_L = const(0x200)
+_SV_SF_DRIVE_LINK_L = const(128)
+_SV_SF_ENC_EVENT = const(16)
+_SV_SF_HIP_ENC_L = const(1)
+_SV_SF_IMU = const(32)
+_SV_SF_IMU_EVENT = const(64)
+_SV_SF_KNEE_DRV_L = const(0x8000)
+_SV_SF_KNEE_LOCK_L = const(0x2000)
+_SV_SF_KNEE_WARN = const(0x20000)
+_SV_SF_LOG = const(0x40000)
+_SV_SF_PILOT = const(0x80000)
+
+
+def _check_copies():
+    for copy, orig in (
+        (_BAT_F_ALARM, BAT.F_ALARM),
+        (_BAT_F_LINK_BAD, BAT.F_LINK_BAD),
+        (_CAN_F_BUS_OFF, CAN.F_BUS_OFF),
+        (_CAN_PS_OPERATION_ENABLED, CAN.PS_OPERATION_ENABLED),
+        (_CAN_STALE_MS, CAN.STALE_MS),
+        (_FB_CUE_FAULT, FB.CUE_FAULT),
+        (_FB_CUE_STATE_ACTIVE, FB.CUE_STATE_ACTIVE),
+        (_FB_CUE_STATE_STATIC, FB.CUE_STATE_STATIC),
+        (_IMU_F_NOT_READY, IMU.F_NOT_READY),
+        (_IMU_F_STALE, IMU.F_STALE),
+        (_L_M_BATTERY_PCT, L.M_BATTERY_PCT),
+        (_L_M_BATT_TEMP, L.M_BATT_TEMP),
+        (_L_M_DRV_POS_L, L.M_DRV_POS_L),
+        (_L_M_DRV_POS_R, L.M_DRV_POS_R),
+        (_L_M_DRV_TQ_L, L.M_DRV_TQ_L),
+        (_L_M_DRV_TQ_R, L.M_DRV_TQ_R),
+        (_L_M_HIP_L, L.M_HIP_L),
+        (_L_M_HIP_R, L.M_HIP_R),
+        (_L_M_HIP_VEL_L, L.M_HIP_VEL_L),
+        (_L_M_HIP_VEL_R, L.M_HIP_VEL_R),
+        (_L_M_KNEE_L, L.M_KNEE_L),
+        (_L_M_KNEE_LOCKED, L.M_KNEE_LOCKED),
+        (_L_M_KNEE_R, L.M_KNEE_R),
+        (_L_M_PITCH, L.M_PITCH),
+        (_L_M_SENSOR_FLAGS, L.M_SENSOR_FLAGS),
+        (_L_M_TICK_US, L.M_TICK_US),
+        (_L_O_CUE, L.O_CUE),
+        (_L_O_KNEE_CMD, L.O_KNEE_CMD),
+        (_L_O_REF_L, L.O_REF_L),
+        (_L_O_REF_R, L.O_REF_R),
+        (_L_O_STATE, L.O_STATE),
+        (_L_O_TAU_L, L.O_TAU_L),
+        (_L_O_TAU_R, L.O_TAU_R),
+        (_SD_I_BUTTONS, SD.I_BUTTONS),
+        (_SD_I_DRIVE_POS_L, SD.I_DRIVE_POS_L),
+        (_SD_I_DRIVE_POS_R, SD.I_DRIVE_POS_R),
+        (_SD_I_DRIVE_TORQUE_L, SD.I_DRIVE_TORQUE_L),
+        (_SD_I_DRIVE_TORQUE_R, SD.I_DRIVE_TORQUE_R),
+        (_SD_I_DRIVE_VEL_L, SD.I_DRIVE_VEL_L),
+        (_SD_I_DRIVE_VEL_R, SD.I_DRIVE_VEL_R),
+        (_SD_I_EVENT, SD.I_EVENT),
+        (_SD_I_FAULTS, SD.I_FAULTS),
+        (_SD_I_HIP_L, SD.I_HIP_L),
+        (_SD_I_HIP_R, SD.I_HIP_R),
+        (_SD_I_HIP_REF_L, SD.I_HIP_REF_L),
+        (_SD_I_HIP_REF_R, SD.I_HIP_REF_R),
+        (_SD_I_KNEE_L, SD.I_KNEE_L),
+        (_SD_I_KNEE_LOCK_L, SD.I_KNEE_LOCK_L),
+        (_SD_I_KNEE_LOCK_R, SD.I_KNEE_LOCK_R),
+        (_SD_I_KNEE_R, SD.I_KNEE_R),
+        (_SD_I_PARAM_SEQ, SD.I_PARAM_SEQ),
+        (_SD_I_PITCH, SD.I_PITCH),
+        (_SD_I_STATE, SD.I_STATE),
+        (_SD_I_SWING, SD.I_SWING),
+        (_SD_I_TICK, SD.I_TICK),
+        (_SD_I_TICK_US, SD.I_TICK_US),
+        (_SD_I_TIME_MS, SD.I_TIME_MS),
+        (_SD_I_TORQUE_CMD_L, SD.I_TORQUE_CMD_L),
+        (_SD_I_TORQUE_CMD_R, SD.I_TORQUE_CMD_R),
+        (_STP_F_OTPW, STP.F_OTPW),
+        (_STP_LOCKED, STP.LOCKED),
+        (_STP_LOCKING, STP.LOCKING),
+        (_STP_LOCK_FAULT, STP.LOCK_FAULT),
+        (_STP_UNLOCKING, STP.UNLOCKING),
+        (_STP_UNLOCKED, STP.UNLOCKED),
+        (_SV_SF_BATT_ALARM, SV.SF_BATT_ALARM),
+        (_SV_SF_BATT_LINK, SV.SF_BATT_LINK),
+        (_SV_SF_BUS_OFF, SV.SF_BUS_OFF),
+        (_SV_SF_CAN_WARN, SV.SF_CAN_WARN),
+        (_SV_SF_DRIVE_FAULT_L, SV.SF_DRIVE_FAULT_L),
+        (_SV_SF_DRIVE_LINK_L, SV.SF_DRIVE_LINK_L),
+        (_SV_SF_ENC_EVENT, SV.SF_ENC_EVENT),
+        (_SV_SF_HIP_ENC_L, SV.SF_HIP_ENC_L),
+        (_SV_SF_IMU, SV.SF_IMU),
+        (_SV_SF_IMU_EVENT, SV.SF_IMU_EVENT),
+        (_SV_SF_KNEE_DRV_L, SV.SF_KNEE_DRV_L),
+        (_SV_SF_KNEE_LOCK_L, SV.SF_KNEE_LOCK_L),
+        (_SV_SF_KNEE_WARN, SV.SF_KNEE_WARN),
+        (_SV_SF_LOG, SV.SF_LOG),
+        (_SV_SF_PILOT, SV.SF_PILOT),
+    ):
+        if copy != orig:
+            raise ImportError("hw: a local constant copy is out of date")
+
+
+_check_copies()
+
 
 class DriverHw:
     def __init__(self, encoders, imu, knees, drives, sdlog, link=None, cue=None,
@@ -65,6 +242,7 @@ class DriverHw:
         self.ready = 0                 # set by background() once the drives are enabled
         self.rec = array("i", [0] * SD.N_FIELDS)
         self._knee_cmd = -1            # unknown: the first actuate() commands both knees
+        self._knee_slot = 0            # rate split of the resting clutches' polls (read())
         self._last_state = -1
         self._last_event = 0
         self._ticks_us = ticks_us
@@ -116,107 +294,120 @@ class DriverHw:
         for i in range(4):
             e = enc[i]
             e.read()
-            meas[L.M_HIP_L + i] = e.angle_mdeg()
+            meas[_L_M_HIP_L + i] = e.angle_mdeg()
             ef = e.flags
             if ef & _ENC_BAD:
-                flags |= SV.SF_HIP_ENC_L << i      # hip L, hip R, knee L, knee R: bits 0..3
+                flags |= _SV_SF_HIP_ENC_L << i      # hip L, hip R, knee L, knee R: bits 0..3
             if ef & _ENC_EVENT:
-                flags |= SV.SF_ENC_EVENT
+                flags |= _SV_SF_ENC_EVENT
         self._imu_poll()
-        meas[L.M_PITCH] = self.imu.pitch_mdeg
+        meas[_L_M_PITCH] = self.imu.pitch_mdeg
         imf = self.imu.flags
-        if imf & (IMU.F_STALE | IMU.F_NOT_READY):
-            flags |= SV.SF_IMU
+        if imf & (_IMU_F_STALE | _IMU_F_NOT_READY):
+            flags |= _SV_SF_IMU
         if imf & _IMU_EVENT:
-            flags |= SV.SF_IMU_EVENT
+            flags |= _SV_SF_IMU_EVENT
         d = self.drives
-        meas[L.M_HIP_VEL_L] = d.vel[0]
-        meas[L.M_HIP_VEL_R] = d.vel[1]
-        meas[L.M_DRV_POS_L] = d.pos_mdeg[0]
-        meas[L.M_DRV_POS_R] = d.pos_mdeg[1]
-        meas[L.M_DRV_TQ_L] = d.torque[0]
-        meas[L.M_DRV_TQ_R] = d.torque[1]
+        meas[_L_M_HIP_VEL_L] = d.vel[0]
+        meas[_L_M_HIP_VEL_R] = d.vel[1]
+        meas[_L_M_DRV_POS_L] = d.pos_mdeg[0]
+        meas[_L_M_DRV_POS_R] = d.pos_mdeg[1]
+        meas[_L_M_DRV_TQ_L] = d.torque[0]
+        meas[_L_M_DRV_TQ_R] = d.torque[1]
         df = d.flags
-        if df & CAN.F_BUS_OFF:
-            flags |= SV.SF_BUS_OFF
+        if df & _CAN_F_BUS_OFF:
+            flags |= _SV_SF_BUS_OFF
         if df & _CAN_WARN:
-            flags |= SV.SF_CAN_WARN
+            flags |= _SV_SF_CAN_WARN
         for leg in range(2):
             lf = d.leg_flags[leg]
-            if (lf & _DRV_LINK or d.pstate[leg] != CAN.PS_OPERATION_ENABLED
-                    or d.age_ms[leg] > CAN.STALE_MS):
-                flags |= SV.SF_DRIVE_LINK_L << leg
+            if (lf & _DRV_LINK or d.pstate[leg] != _CAN_PS_OPERATION_ENABLED
+                    or d.age_ms[leg] > _CAN_STALE_MS):
+                flags |= _SV_SF_DRIVE_LINK_L << leg
             if lf & _DRV_FAULT:
-                flags |= SV.SF_DRIVE_FAULT_L << leg
+                flags |= _SV_SF_DRIVE_FAULT_L << leg
         locked = 0
+        # Knee clutches, rate split (docs/performance.md §5): a clutch that is moving (homing is
+        # part of a move) is polled every tick, because its lock state machine counts move time
+        # in polls; one at rest only every KNEE_REST_POLL_TICKS ticks, the legs half a period
+        # apart, so no tick polls both resting clutches and a resting driver's fault is still
+        # seen within a few ms.
+        slot = self._knee_slot + 1
+        if slot >= KNEE_REST_POLL_TICKS:
+            slot = 0
+        self._knee_slot = slot
         for leg in range(2):
             k = self.knees[leg]
-            k.poll()
             st = k.lock_state
-            if st == STP.LOCKED:
+            if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == leg * _KNEE_HALF:
+                k.poll()
+                st = k.lock_state
+            if st == _STP_LOCKED:
                 locked |= 1 << leg
-            elif st == STP.LOCK_FAULT:
-                flags |= SV.SF_KNEE_LOCK_L << leg
+            elif st == _STP_LOCK_FAULT:
+                flags |= _SV_SF_KNEE_LOCK_L << leg
             kf = k.flags
             if kf & _STP_DRV:
-                flags |= SV.SF_KNEE_DRV_L << leg
-            if kf & STP.F_OTPW:
-                flags |= SV.SF_KNEE_WARN
-        meas[L.M_KNEE_LOCKED] = locked
+                flags |= _SV_SF_KNEE_DRV_L << leg
+            if kf & _STP_F_OTPW:
+                flags |= _SV_SF_KNEE_WARN
+        meas[_L_M_KNEE_LOCKED] = locked
         sd = self.sd
         if sd.flags & _SD_BAD or sd.lost != self._sd_lost:
-            flags |= SV.SF_LOG
+            flags |= _SV_SF_LOG
             self._sd_lost = sd.lost
         link = self.link
         if link is not None and not link.pilot_ok:
-            flags |= SV.SF_PILOT
+            flags |= _SV_SF_PILOT
         bat = self.battery
         if bat is not None:
             self._bat_tick()
-            meas[L.M_BATTERY_PCT] = bat.soc_pct
-            meas[L.M_BATT_TEMP] = bat.temp_dC
+            meas[_L_M_BATTERY_PCT] = bat.soc_pct
+            meas[_L_M_BATT_TEMP] = bat.temp_dC
             bf = bat.flags
-            if bf & BAT.F_LINK_BAD:
-                flags |= SV.SF_BATT_LINK
-            if bf & BAT.F_ALARM:
-                flags |= SV.SF_BATT_ALARM
+            if bf & _BAT_F_LINK_BAD:
+                flags |= _SV_SF_BATT_LINK
+            if bf & _BAT_F_ALARM:
+                flags |= _SV_SF_BATT_ALARM
         else:
-            meas[L.M_BATTERY_PCT] = 100
-            meas[L.M_BATT_TEMP] = 250
-        meas[L.M_TICK_US] = self.deadline_tick_us
+            meas[_L_M_BATTERY_PCT] = 100
+            meas[_L_M_BATT_TEMP] = 250
+        meas[_L_M_TICK_US] = self.deadline_tick_us
         self.sensor_flags = flags
-        meas[L.M_SENSOR_FLAGS] = flags
+        meas[_L_M_SENSOR_FLAGS] = flags
 
     def actuate(self, out):
-        self._drive_tick(out[L.O_TAU_L], out[L.O_TAU_R])
+        self._drive_tick(out[_L_O_TAU_L], out[_L_O_TAU_R])
         # Knee clutches, level-triggered: the wanted state is requested every tick (lock() and
         # unlock() do nothing when the clutch is already there or on its way), so a request
         # made while the driver was busy (homing at boot) is not lost and a clutch still
         # travelling the other way is retargeted at once.  LOCK_FAULT is left to the
         # supervisor: no blind retry.
-        kc = out[L.O_KNEE_CMD]
+        kc = out[_L_O_KNEE_CMD]
         for leg in range(2):
             k = self.knees[leg]
-            if k.lock_state != STP.LOCK_FAULT:
-                if kc & (1 << leg):
+            st = k.lock_state
+            # (the same test lock()/unlock() start with, here to save two calls a tick)
+            if kc & (1 << leg):
+                if st == _STP_UNLOCKED or st == _STP_UNLOCKING:
                     k.lock()
-                else:
-                    k.unlock()
+            elif st == _STP_LOCKED or st == _STP_LOCKING:
+                k.unlock()
         self._knee_cmd = kc
         cue = self.cue
         if cue is not None:
-            st = out[L.O_STATE]
+            st = out[_L_O_STATE]
             if st != self._last_state:
                 if self._last_state == FAULT:
                     cue.stop()      # the fault alarm repeats until the pilot-side reset
                 if st == FAULT:
-                    cue.cue(FB.CUE_FAULT)
+                    cue.cue(_FB_CUE_FAULT)
                 elif is_active(st):
-                    cue.cue(FB.CUE_STATE_ACTIVE)
+                    cue.cue(_FB_CUE_STATE_ACTIVE)
                 else:
-                    cue.cue(FB.CUE_STATE_STATIC)
+                    cue.cue(_FB_CUE_STATE_STATIC)
                 self._last_state = st
-            c = out[L.O_CUE]
+            c = out[_L_O_CUE]
             if c:
                 cue.cue(c)          # supervisor cue (low battery, pilot lost, refused, fault)
             cue.tick()
@@ -226,33 +417,33 @@ class DriverHw:
         meas = loop.meas
         out = loop.out
         fsm = loop.fsm
-        r[SD.I_TICK] = loop.ticks
-        r[SD.I_TIME_MS] = fsm.t_ms
-        r[SD.I_STATE] = fsm.state
-        r[SD.I_SWING] = fsm.swing
-        r[SD.I_KNEE_LOCK_L] = self.knees[0].lock_state
-        r[SD.I_KNEE_LOCK_R] = self.knees[1].lock_state
-        r[SD.I_HIP_L] = meas[L.M_HIP_L]
-        r[SD.I_HIP_R] = meas[L.M_HIP_R]
-        r[SD.I_KNEE_L] = meas[L.M_KNEE_L]
-        r[SD.I_KNEE_R] = meas[L.M_KNEE_R]
-        r[SD.I_PITCH] = meas[L.M_PITCH]
-        r[SD.I_HIP_REF_L] = out[L.O_REF_L]
-        r[SD.I_HIP_REF_R] = out[L.O_REF_R]
-        r[SD.I_TORQUE_CMD_L] = out[L.O_TAU_L]
-        r[SD.I_TORQUE_CMD_R] = out[L.O_TAU_R]
-        r[SD.I_DRIVE_POS_L] = meas[L.M_DRV_POS_L]
-        r[SD.I_DRIVE_POS_R] = meas[L.M_DRV_POS_R]
-        r[SD.I_DRIVE_VEL_L] = meas[L.M_HIP_VEL_L]
-        r[SD.I_DRIVE_VEL_R] = meas[L.M_HIP_VEL_R]
-        r[SD.I_DRIVE_TORQUE_L] = meas[L.M_DRV_TQ_L]
-        r[SD.I_DRIVE_TORQUE_R] = meas[L.M_DRV_TQ_R]
-        r[SD.I_TICK_US] = self.tick_us
-        r[SD.I_BUTTONS] = self.link.held if self.link is not None else 0
-        r[SD.I_EVENT] = self._last_event
+        r[_SD_I_TICK] = loop.ticks
+        r[_SD_I_TIME_MS] = fsm.t_ms
+        r[_SD_I_STATE] = fsm.state
+        r[_SD_I_SWING] = fsm.swing
+        r[_SD_I_KNEE_LOCK_L] = self.knees[0].lock_state
+        r[_SD_I_KNEE_LOCK_R] = self.knees[1].lock_state
+        r[_SD_I_HIP_L] = meas[_L_M_HIP_L]
+        r[_SD_I_HIP_R] = meas[_L_M_HIP_R]
+        r[_SD_I_KNEE_L] = meas[_L_M_KNEE_L]
+        r[_SD_I_KNEE_R] = meas[_L_M_KNEE_R]
+        r[_SD_I_PITCH] = meas[_L_M_PITCH]
+        r[_SD_I_HIP_REF_L] = out[_L_O_REF_L]
+        r[_SD_I_HIP_REF_R] = out[_L_O_REF_R]
+        r[_SD_I_TORQUE_CMD_L] = out[_L_O_TAU_L]
+        r[_SD_I_TORQUE_CMD_R] = out[_L_O_TAU_R]
+        r[_SD_I_DRIVE_POS_L] = meas[_L_M_DRV_POS_L]
+        r[_SD_I_DRIVE_POS_R] = meas[_L_M_DRV_POS_R]
+        r[_SD_I_DRIVE_VEL_L] = meas[_L_M_HIP_VEL_L]
+        r[_SD_I_DRIVE_VEL_R] = meas[_L_M_HIP_VEL_R]
+        r[_SD_I_DRIVE_TORQUE_L] = meas[_L_M_DRV_TQ_L]
+        r[_SD_I_DRIVE_TORQUE_R] = meas[_L_M_DRV_TQ_R]
+        r[_SD_I_TICK_US] = self.tick_us
+        r[_SD_I_BUTTONS] = self.link.held if self.link is not None else 0
+        r[_SD_I_EVENT] = self._last_event
         self._last_event = 0
-        r[SD.I_FAULTS] = loop.sup.faults_word()   # docs/safety.md "Log word"
-        r[SD.I_PARAM_SEQ] = self.param_seq
+        r[_SD_I_FAULTS] = loop.sup.faults_word()   # docs/safety.md "Log word"
+        r[_SD_I_PARAM_SEQ] = self.param_seq
         self._sd_append(r)
         self.uptime_ms += 1
         if self._ticks_us is not None:

@@ -10,6 +10,7 @@
 # the pipeline is not primed, on an interleaved diagnostics read, on a parity retry and on
 # error-flag recovery (at most 7 frames in the worst case).
 from firmware.compat import const
+from firmware import kernels as _K
 from firmware.fixed import counts_to_mdeg
 
 # Command words (FS §10, parity included).
@@ -75,6 +76,13 @@ def parity_ok(w):
     w ^= w >> 2
     w ^= w >> 1
     return (w & 1) == 0
+
+
+# The viper kernel (firmware/kernels.py) where the runtime has it; parity_ok_plain stays the
+# reference (test_kernels.py: both agree on all 65536 words).
+parity_ok_plain = parity_ok
+if _K.parity_even is not None:
+    parity_ok = _K.parity_even
 
 
 def command(addr, read):

@@ -284,53 +284,64 @@ class CanMaster:
             self._mflags &= ~F_RX_BACKLOG
         running = self.phase >= PH_ENABLE and self.phase != PH_FAILED
         en = True
+        # the per-drive arrays in locals: one attribute lookup each per tick, not per use
+        leg_flags = self.leg_flags
+        got_a = self._got
+        lost = self.lost_tpdo
+        age = self.age_ms
+        hb_age = self.hb_age
+        pstate = self.pstate
+        sync_running = self._sync_out and running
+        hb_timeout = self.hb_timeout_ms if running else 0
         for leg in range(2):
-            lf = self.leg_flags[leg]
-            if self._sync_out and running:
-                got = self._got[leg]
+            lf = leg_flags[leg]
+            if sync_running:
+                got = got_a[leg]
                 if got != 3:
-                    if self.lost_tpdo[leg] < _LIM30 - 2:   # counters stay small ints
+                    if lost[leg] < _LIM30 - 2:   # counters stay small ints
                         if not got & 1:
-                            self.lost_tpdo[leg] += 1
+                            lost[leg] += 1
                         if not got & 2:
-                            self.lost_tpdo[leg] += 1
+                            lost[leg] += 1
                     lf |= F_TPDO_MISSING
                 else:
                     lf &= ~F_TPDO_MISSING
-            self._got[leg] = 0
-            if self.age_ms[leg] < _LIM30:
-                self.age_ms[leg] += 1
+            got_a[leg] = 0
+            a = age[leg]
+            if a < _LIM30:
+                a += 1
+                age[leg] = a
             # heartbeat consumer: from NMT start on (the producer 1017h is configured by then)
-            if running and self.hb_timeout_ms > 0:
-                if self.hb_age[leg] < _LIM30:
-                    self.hb_age[leg] += 1
-                if self.hb_age[leg] > self.hb_timeout_ms and not lf & F_HEARTBEAT_LOST:
+            if hb_timeout > 0:
+                h = hb_age[leg]
+                if h < _LIM30:
+                    h += 1
+                    hb_age[leg] = h
+                if h > hb_timeout and not lf & F_HEARTBEAT_LOST:
                     lf |= F_HEARTBEAT_LOST
                     self.hb_lost_events[leg] += 1
-            ps = self.pstate[leg]
+            ps = pstate[leg]
             if ps == PS_FAULT or ps == PS_FAULT_REACTION_ACTIVE:
                 lf |= F_DRIVE_FAULT
             else:
                 lf &= ~F_DRIVE_FAULT
-            self.leg_flags[leg] = lf
+            leg_flags[leg] = lf
             if (ps != PS_OPERATION_ENABLED or lf & (F_HEARTBEAT_LOST | F_DRIVE_FAULT | F_DRIVE_RESET)
-                    or self.age_ms[leg] > STALE_MS):
+                    or a > STALE_MS):
                 en = False
         self.enabled = en and self.enable_req == 1
         f = self._mflags | self.leg_flags[0] | self.leg_flags[1]
         self.flags = f
         self.flags_seen |= f
 
-    def _leg_of(self, node):
-        if node == self.node_ids[0]:
-            return 0
-        if node == self.node_ids[1]:
-            return 1
-        return -1
-
     def _dispatch(self, cob, dlc):
-        leg = self._leg_of(cob & 0x7F)
-        if leg < 0:
+        node = cob & 0x7F
+        ids = self.node_ids
+        if node == ids[0]:
+            leg = 0
+        elif node == ids[1]:
+            leg = 1
+        else:
             return
         fn = cob & 0x780
         d = self._rxbuf

@@ -19,6 +19,7 @@
 import struct
 
 from firmware.compat import const
+from firmware import kernels as _K
 
 try:
     from binascii import crc32 as _crc32  # present on CPython and both MicroPython ports
@@ -111,6 +112,34 @@ def pack_record(buf, off, rec):
                      rec[11], rec[12], rec[13], rec[14], rec[15], rec[16], rec[17], rec[18],
                      rec[19], rec[20], tu, rec[22] & 0xFF, rec[23] & 0xFF, rec[24],
                      rec[25] & 0xFFFF)
+
+
+def _probe_record():
+    # a record that exercises every field's width, sign and saturation
+    from array import array
+
+    rec = array("i", [0] * N_FIELDS)
+    for k in range(N_FIELDS):
+        rec[k] = (-1 if k & 1 else 1) * (0x1234567 + k * 0x10203)
+    rec[21] = 70000
+    return rec
+
+
+# The viper kernel (firmware/kernels.py) replaces the plain twin above where the runtime has it,
+# after proving at import that both write the same bytes (test_kernels.py checks many records).
+if _K.pack_record is not None:
+    _a = bytearray(RECORD_SIZE)
+    _b = bytearray(RECORD_SIZE)
+    _r = _probe_record()
+    pack_record(_a, 0, _r)
+    _K.pack_record(_b, 0, _r)
+    if _a != _b:
+        raise ImportError("sdlog: the viper pack_record disagrees with the plain twin")
+    pack_record_plain = pack_record
+    pack_record = _K.pack_record
+    _a = _b = _r = None
+else:
+    pack_record_plain = pack_record
 
 
 # --- block layout ------------------------------------------------------------------------------

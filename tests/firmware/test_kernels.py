@@ -1,0 +1,108 @@
+# The viper kernels (firmware/kernels.py) against their plain twins, bit for bit, and the plain
+# twins against references that share no code with them (a popcount; struct.pack with the
+# schema's own format string).  On runtimes without the native emitter (WebAssembly, CPython)
+# the viper half has nothing to compare and only the plain half runs.
+import struct
+from array import array
+
+from firmware import kernels as K
+from firmware.compat import HAVE_VIPER
+from firmware.drivers import as5048a as ENC
+from firmware.drivers import sdlog as SD
+
+
+def _popcount(w):
+    n = 0
+    while w:
+        n += w & 1
+        w >>= 1
+    return n
+
+
+def test_kernels_present_exactly_where_viper_is():
+    assert (K.parity_even is not None) == HAVE_VIPER
+    assert (K.pack_record is not None) == HAVE_VIPER
+    # the drivers use the kernel where it exists
+    assert (ENC.parity_ok is K.parity_even) == HAVE_VIPER
+    assert (SD.pack_record is K.pack_record) == HAVE_VIPER
+
+
+def test_parity_plain_against_popcount():
+    w = 0
+    while w < 0x10000:
+        assert ENC.parity_ok_plain(w) == (_popcount(w) % 2 == 0)
+        w += 1
+
+
+def test_parity_viper_equals_plain_on_every_word():
+    if K.parity_even is None:
+        return
+    w = 0
+    while w < 0x10000:
+        assert bool(K.parity_even(w)) == ENC.parity_ok_plain(w)
+        w += 1
+
+
+class _Lcg:
+    # deterministic pseudo-random int32 values, the same on every runtime (31-bit safe)
+    def __init__(self, seed):
+        self.s = seed
+
+    def u16(self):
+        self.s = (self.s * 1103515245 + 12345) & 0x7FFFFFFF
+        return self.s >> 15
+
+    def i32(self):
+        v = (self.u16() << 16) | self.u16()
+        return v - 0x100000000 if v & 0x80000000 else v
+
+
+_EDGES = (0, 1, -1, 255, 256, -256, 65535, 65536, -65536, 0x7FFFFFFF, -0x80000000, 70000, -7)
+
+
+def _records(n):
+    rng = _Lcg(12345)
+    for i in range(n):
+        rec = array("i", [0] * SD.N_FIELDS)
+        for k in range(SD.N_FIELDS):
+            if i < len(_EDGES):
+                rec[k] = _EDGES[(i + k) % len(_EDGES)]
+            else:
+                rec[k] = rng.i32()
+        yield rec
+
+
+def _reference_bytes(rec):
+    # what the schema says the record is: RECORD_FORMAT, tick_us saturated, narrow fields masked
+    fmt = SD.RECORD_FORMAT
+    vals = []
+    for k in range(SD.N_FIELDS):
+        v = rec[k]
+        code = fmt[1 + k]
+        if k == SD.I_TICK_US:
+            v = 0 if v < 0 else (65535 if v > 65535 else v)
+        elif code == "B":
+            v &= 0xFF
+        elif code == "H":
+            v &= 0xFFFF
+        vals.append(v)
+    return struct.pack(fmt, *vals)
+
+
+def test_pack_record_plain_against_schema():
+    for rec in _records(300):
+        buf = bytearray(SD.RECORD_SIZE + 5)
+        SD.pack_record_plain(buf, 3, rec)
+        assert bytes(buf[3:3 + SD.RECORD_SIZE]) == _reference_bytes(rec)
+        assert buf[0:3] == bytearray(3) and buf[-2:] == bytearray(2)   # nothing outside
+
+
+def test_pack_record_viper_equals_plain():
+    if K.pack_record is None:
+        return
+    for rec in _records(2000):
+        a = bytearray(b"\xaa" * (SD.RECORD_SIZE + 7))
+        b = bytearray(b"\xaa" * (SD.RECORD_SIZE + 7))
+        SD.pack_record_plain(a, 5, rec)
+        K.pack_record(b, 5, rec)
+        assert a == b
