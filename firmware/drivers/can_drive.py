@@ -151,16 +151,16 @@ def _gcd(a, b):
     return a
 
 
+# power_state() precomputed for every value of the statusword's low 7 bits (both FS §6 masks,
+# 0x4F and 0x6F, lie inside 0x7F): the tick looks the state up instead of calling it per TPDO1.
+_PS_OF_LOW7 = bytes([power_state(i) for i in range(128)])
+
+
 def _div_round(a, b):
     """round(a / b) half away from zero, b > 0, ints only."""
     if a >= 0:
         return (a + (b >> 1)) // b
     return -((-a + (b >> 1)) // b)
-
-
-def _i16(lo, hi):
-    v = lo | (hi << 8)
-    return v - 0x10000 if v & 0x8000 else v
 
 
 class CanMaster:
@@ -348,8 +348,10 @@ class CanMaster:
         if fn == COB_TPDO1 and dlc >= 4:
             sw = d[0] | (d[1] << 8)
             self.statusword[leg] = sw
-            self.pstate[leg] = power_state(sw)
-            p = _i16(d[2], d[3])
+            self.pstate[leg] = _PS_OF_LOW7[sw & 0x7F]
+            p = d[2] | (d[3] << 8)
+            if p & 0x8000:
+                p -= 0x10000
             self.torque[leg] = _div_round(p * self._fb_num, self._fb_den) if -self._fb_lim < p < self._fb_lim else 0
             if dlc >= 5:
                 m = d[4]

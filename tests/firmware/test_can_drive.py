@@ -320,3 +320,13 @@ def test_tick_allocation_free():
         assert after == before, after - before
     assert res[0] and res[1]
     assert m.lost_tpdo[0] >= 2 and m.bus_off_events == 1
+
+
+def test_power_state_table_equals_power_state_for_every_statusword():
+    # the tick's lookup table (precomputed from the low 7 bits) against the FS §6 decoder
+    from firmware.drivers import can_drive as C
+
+    sw = 0
+    while sw < 0x10000:
+        assert C._PS_OF_LOW7[sw & 0x7F] == C.power_state(sw)
+        sw += 1
