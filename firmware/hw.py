@@ -294,7 +294,7 @@ class DriverHw:
         for i in range(4):
             e = enc[i]
             e.read()
-            meas[_L_M_HIP_L + i] = e.angle_mdeg()
+            meas[_L_M_HIP_L + i] = e.mdeg
             ef = e.flags
             if ef & _ENC_BAD:
                 flags |= _SV_SF_HIP_ENC_L << i      # hip L, hip R, knee L, knee R: bits 0..3

@@ -122,6 +122,7 @@ class AS5048A:
         self.magnitude = -1
         self.zero = 0
         self.sign = 1
+        self.mdeg = 0                   # angle_mdeg() of the last good count, kept by read()
         self._same = 0
 
     # --- bus -----------------------------------------------------------------------------------
@@ -249,7 +250,8 @@ class AS5048A:
         else:
             self._same = 0
             self.flags &= ~F_FROZEN
-        self.count = c
+            self.count = c
+            self._update_mdeg()         # precomputed once per new count, not per use
         self.age = 0
         self.flags &= ~F_STALE
         return c
@@ -288,12 +290,17 @@ class AS5048A:
         """Software zero: angle_mdeg() is (count - zero) * sign in mdeg (never burns OTP)."""
         self.zero = count & _DATA
         self.sign = -1 if sign < 0 else 1
+        self._update_mdeg()
 
     def angle_mdeg(self):
-        """Last good angle in mdeg relative to the zero, wrapped to [-180000, 180000)."""
+        """Last good angle in mdeg relative to the zero, wrapped to [-180000, 180000).  read()
+        and set_zero() keep the same value in the attribute .mdeg, which the tick reads."""
         if self.count < 0:
             return 0
         a = counts_to_mdeg(self.count, self.zero)
         if self.sign < 0 and a != -180000:
             a = -a
         return a
+
+    def _update_mdeg(self):
+        self.mdeg = self.angle_mdeg()

@@ -310,3 +310,17 @@ def test_read_allocation_free():
         heap_unlock()
     assert res[0] == 1
     assert enc.parity_errors >= 1 and enc.ef_events >= 1 and enc.line_faults >= 1
+
+
+def test_mdeg_attribute_follows_reads_and_zero():
+    # the tick reads .mdeg (kept by read() and set_zero()); it must always equal angle_mdeg()
+    bus, cs, dev, enc = make(angle=0)
+    assert enc.mdeg == 0 and enc.angle_mdeg() == 0
+    zeros = ((0, 1), (0x1234, 1), (0x1234, -1), (16383, -1), (8192, 1))
+    for i in range(60):
+        dev.angle = (i * 977) & 0x3FFF
+        enc.read()
+        if i % 12 == 0:
+            z, sg = zeros[(i // 12) % len(zeros)]
+            enc.set_zero(z, sg)
+        assert enc.mdeg == enc.angle_mdeg(), (i, enc.count)
