@@ -383,6 +383,24 @@ class Supervisor:
         imm = 0
 
         # --- hips: range, rate, learned offset, cross-check, substitution ---------------------
+        # (the per-leg arrays in locals: one attribute lookup per tick instead of one per use)
+        prev_hip = self._prev_hip
+        jumps = self._jumps
+        learn_sum = self._learn_sum
+        learn_n = self._learn_n
+        xc_ms = self._xc_ms
+        drv_ms = self._drv_ms
+        tqf_ms = self._tqf_ms
+        track_ms = self._track_ms
+        env_ms = self._env_ms
+        have_prev = self._have_prev
+        learned = self.learned
+        offset = self.offset
+        tq_ring = self._tq
+        tq_i = self._tq_i
+        tq_full = self._tq_n >= _TQ_RING
+        active = _ACTIVE[st]
+        walk = _WALK[st]
         for leg in range(2):
             a = meas[_M_HIP_L + leg]
             d = meas[_M_DRV_POS_L + leg]
@@ -391,41 +409,41 @@ class Supervisor:
             if not enc_bad:
                 if a < HIP_MIN_MDEG or a > HIP_MAX_MDEG:
                     enc_bad = 1
-                elif self._have_prev[leg]:
-                    step = a - self._prev_hip[leg]
+                elif have_prev[leg]:
+                    step = a - prev_hip[leg]
                     if step > ENC_STEP_MAX_MDEG or step < -ENC_STEP_MAX_MDEG:
                         warn |= W_ENC
-                        j = self._jumps[leg] + 1
+                        j = jumps[leg] + 1
                         if j >= ENC_JUMPS_TRIP:
                             j = ENC_JUMPS_TRIP
                             enc_bad = 1
                         else:
-                            a = self._prev_hip[leg]      # hold one implausible sample
-                        self._jumps[leg] = j
+                            a = prev_hip[leg]      # hold one implausible sample
+                        jumps[leg] = j
                     else:
-                        self._jumps[leg] = 0
-            if not self.learned[leg] and not enc_bad and not drv_bad:
+                        jumps[leg] = 0
+            if not learned[leg] and not enc_bad and not drv_bad:
                 x = d - a
                 if -_DIFF_CAP < x < _DIFF_CAP:
-                    self._learn_sum[leg] += x
-                    n = self._learn_n[leg] + 1
-                    self._learn_n[leg] = n
+                    learn_sum[leg] += x
+                    n = learn_n[leg] + 1
+                    learn_n[leg] = n
                     if n >= LEARN_TICKS:
-                        self.offset[leg] = self._learn_sum[leg] >> _LEARN_SHIFT
-                        self.learned[leg] = 1
-            can_sub = self.learned[leg] and not drv_bad
-            if self.learned[leg] and not enc_bad and not drv_bad:
-                x = d - self.offset[leg] - a
+                        offset[leg] = learn_sum[leg] >> _LEARN_SHIFT
+                        learned[leg] = 1
+            can_sub = learned[leg] and not drv_bad
+            if learned[leg] and not enc_bad and not drv_bad:
+                x = d - offset[leg] - a
                 if x > XCHECK_MDEG or x < -XCHECK_MDEG:
-                    n = self._xc_ms[leg] + 1
-                    self._xc_ms[leg] = n
+                    n = xc_ms[leg] + 1
+                    xc_ms[leg] = n
                     if n > XCHECK_MS:
                         live |= T_ENC_XCHECK
                         self.use_drive |= 1 << leg
                         vleg = leg
                         vval = x
                 else:
-                    self._xc_ms[leg] = 0
+                    xc_ms[leg] = 0
             if enc_bad:
                 live |= T_HIP_ENC
                 if vleg < 0:
@@ -435,26 +453,26 @@ class Supervisor:
                     imm |= T_HIP_ENC
                     toff |= 1 << leg
             if (enc_bad or (self.use_drive >> leg) & 1) and can_sub:
-                a = d - self.offset[leg]
+                a = d - offset[leg]
             elif (self.use_drive >> leg) & 1:
                 toff |= 1 << leg                      # neither source can be trusted
             meas[_M_HIP_L + leg] = a
-            self._prev_hip[leg] = a
-            self._have_prev[leg] = 1
+            prev_hip[leg] = a
+            have_prev[leg] = 1
             # drives: link and fault, per leg
             if sf & (SF_BUS_OFF | (SF_DRIVE_LINK_L << leg)):
-                n = self._drv_ms[leg] + 1
-                self._drv_ms[leg] = n
+                n = drv_ms[leg] + 1
+                drv_ms[leg] = n
                 if n > DRIVE_LINK_MS:
                     live |= T_DRIVE_LINK
                     toff |= 1 << leg
             else:
-                self._drv_ms[leg] = 0
+                drv_ms[leg] = 0
             if sf & (SF_DRIVE_FAULT_L << leg):
                 live |= T_DRIVE_FAULT
                 toff |= 1 << leg
             # drive torque follows the command of 2..4 ticks earlier (drive latency)
-            if not drv_bad and self._tq_n >= _TQ_RING:
+            if not drv_bad and tq_full:
                 tq = meas[_M_DRV_TQ_L + leg]
                 if tq > TORQUE_DRIVE_MAX_MNM or tq < -TORQUE_DRIVE_MAX_MNM:
                     live |= T_TORQUE
@@ -462,46 +480,46 @@ class Supervisor:
                     vval = tq
                 best = 0x3FFFFFFF
                 for k in range(2, 5):
-                    e = tq - self._tq[leg * _TQ_RING + ((self._tq_i - k) & _TQ_MASK)]
+                    e = tq - tq_ring[leg * _TQ_RING + ((tq_i - k) & _TQ_MASK)]
                     if e < 0:
                         e = -e
                     if e < best:
                         best = e
                 if best > TORQUE_FOLLOW_MNM:
-                    n = self._tqf_ms[leg] + 1
-                    self._tqf_ms[leg] = n
+                    n = tqf_ms[leg] + 1
+                    tqf_ms[leg] = n
                     if n > TORQUE_FOLLOW_MS:
                         live |= T_TORQUE
                         vleg = leg
                         vval = best
                 else:
-                    self._tqf_ms[leg] = 0
+                    tqf_ms[leg] = 0
             else:
-                self._tqf_ms[leg] = 0
+                tqf_ms[leg] = 0
             # tracking (active states) and the walking envelope, against last tick's reference
             a = meas[_M_HIP_L + leg]
-            if _ACTIVE[st] and not (toff >> leg) & 1:
+            if active and not (toff >> leg) & 1:
                 e = out[_O_REF_L + leg] - a
                 if e > TRACK_MAX_MDEG or e < -TRACK_MAX_MDEG:
-                    n = self._track_ms[leg] + 1
-                    self._track_ms[leg] = n
+                    n = track_ms[leg] + 1
+                    track_ms[leg] = n
                     if n > TRACK_MS:
                         live |= T_TRACKING
                         vleg = leg
                         vval = e
                 else:
-                    self._track_ms[leg] = 0
+                    track_ms[leg] = 0
             else:
-                self._track_ms[leg] = 0
-            if _WALK[st] and (a < self.env_lo or a > self.env_hi):
-                n = self._env_ms[leg] + 1
-                self._env_ms[leg] = n
+                track_ms[leg] = 0
+            if walk and (a < self.env_lo or a > self.env_hi):
+                n = env_ms[leg] + 1
+                env_ms[leg] = n
                 if n > ENVELOPE_MS:
                     live |= T_ENVELOPE
                     vleg = leg
                     vval = a
             else:
-                self._env_ms[leg] = 0
+                env_ms[leg] = 0
 
         if sf & (SF_KNEE_ENC_L | SF_KNEE_ENC_R):
             live |= T_KNEE_ENC
