@@ -452,22 +452,30 @@ class CanMaster:
             self.flags_seen |= F_BUS_OFF
             return
         ok = True
+        pstate = self.pstate
+        fr = self._fr
+        steady = self.enable_req
         for leg in range(2):
-            cw = self._controlword(leg)
+            ps = pstate[leg]
+            if steady and ps == PS_OPERATION_ENABLED and not fr[leg]:
+                cw = CW_ENABLE_OPERATION   # the steady state: what _controlword() answers here
+            else:
+                cw = self._controlword(leg)
             self.cw[leg] = cw
             t = torque_l_mNm if leg == 0 else torque_r_mNm
             p = 0
-            if cw == CW_ENABLE_OPERATION and self.pstate[leg] == PS_OPERATION_ENABLED:
+            if cw == CW_ENABLE_OPERATION and ps == PS_OPERATION_ENABLED:
                 lim = self._cmd_lim
                 if t > lim:
                     t = lim
                 elif t < -lim:
                     t = -lim
                 p = _div_round(t * self._tq_num, self._tq_den)
-                if p > self._max_permille:
-                    p = self._max_permille
-                elif p < -self._max_permille:
-                    p = -self._max_permille
+                mp = self._max_permille
+                if p > mp:
+                    p = mp
+                elif p < -mp:
+                    p = -mp
             b = self._rpdo[leg]
             b[0] = cw & 0xFF
             b[1] = (cw >> 8) & 0xFF

@@ -330,3 +330,20 @@ def test_power_state_table_equals_power_state_for_every_statusword():
     while sw < 0x10000:
         assert C._PS_OF_LOW7[sw & 0x7F] == C.power_state(sw)
         sw += 1
+
+
+def test_command_steady_state_shortcut_agrees_with_the_sequencer():
+    # command() skips _controlword() only in "enable requested, Operation enabled, no fault
+    # reset pending"; the sequencer must give Enable operation exactly there
+    can, drives, m = rig()
+    states = (C.PS_NOT_READY, C.PS_SWITCH_ON_DISABLED, C.PS_READY_TO_SWITCH_ON,
+              C.PS_SWITCHED_ON, C.PS_OPERATION_ENABLED, C.PS_QUICK_STOP_ACTIVE,
+              C.PS_FAULT_REACTION_ACTIVE, C.PS_FAULT, C.PS_UNKNOWN)
+    for req in (0, 1):
+        m.enable_req = req
+        for ps in states:
+            m.pstate[0] = ps
+            m._fr[0] = 0
+            cw = m._controlword(0)
+            if req and ps == C.PS_OPERATION_ENABLED:
+                assert cw == C.CW_ENABLE_OPERATION
