@@ -19,7 +19,7 @@ Q15_ONE = const(32768)
 
 # CORDIC: atan(2**-i) in units of mdeg/256 (1/256 mdeg keeps the table's rounding error far below
 # the 10 mdeg budget), i = 0..17.  Checked against math.atan in tests/firmware/test_fixed.py.
-_ATAN_TAB = (11520000, 6800653, 3593278, 1824004, 915542, 458217, 229164, 114589, 57295,
+ATAN_TAB = (11520000, 6800653, 3593278, 1824004, 915542, 458217, 229164, 114589, 57295,
              28648, 14324, 7162, 3581, 1790, 895, 448, 224, 112)
 _CORDIC_N = const(18)
 _ANGLE_FRAC = const(8)  # table units are mdeg << 8
@@ -173,7 +173,7 @@ def atan2_mdeg(y, x):
         m <<= 1
         x <<= 1
         y <<= 1
-    tab = _ATAN_TAB
+    tab = ATAN_TAB
     i = 0
     while i < _CORDIC_N:
         if y > 0:
@@ -198,7 +198,7 @@ def _sin_q28(a):
     z = a << _ANGLE_FRAC     # |z| <= 23.04e6
     x = _CORDIC_X0
     y = 0
-    tab = _ATAN_TAB
+    tab = ATAN_TAB
     i = 0
     while i < _CORDIC_N:
         if z >= 0:

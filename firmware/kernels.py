@@ -3,17 +3,19 @@
 # Runtimes whose compiler has the native emitter (the MicroPython unix port, the boards) get the
 # viper version; the others (the WebAssembly port rejects the decorator at compile time, CPython
 # has no such thing) keep the plain twin that the calling module defines.  tests/firmware/
-# test_kernels.py proves the two agree bit for bit wherever both exist.
+# test_kernels.py proves the two agree bit for bit wherever both exist.  The calling module picks
+# (`x = kernels.x or plain_x`): kernels depends on firmware.fixed, never the other way.
 #
 # The viper source is compiled here with exec() instead of living in a .py file of its own: a
 # file with @micropython.viper only compiles with `mpy-cross -march=...`, so the firmware would
 # stop being one architecture-independent bytecode image.  This way the image is plain bytecode
 # and each board compiles its kernels for its own CPU once, at import (background context).
 #
-# Why these two (docs/performance.md §6): they are the tick's byte loops.  parity_even runs on
-# every AS5048A frame (4-8 per tick); pack_record packs the 82-byte SD record every tick, where
-# the plain twin's struct.pack_into call with 29 arguments is the dearest single statement of
-# the log path.
+# Why these three (docs/performance.md §6): they are the tick's loops over bits and bytes.
+# parity_even runs on every AS5048A frame (4-8 per tick); pack_record packs the 82-byte SD
+# record every tick, where the plain twin's struct.pack_into call with 29 arguments is the
+# dearest single statement of the log path; atan2_mdeg (18 CORDIC iterations) turns each DMP
+# quaternion into the torso pitch and made the IMU packet ticks the slowest ticks of a walk.
 from firmware.compat import HAVE_VIPER
 
 # Record layout written by pack_record: it must equal firmware/drivers/sdlog.py RECORD_FORMAT
@@ -79,14 +81,73 @@ def pack_record(buf: ptr8, off: int, rec: ptr32):
     v = rec[25]
     buf[off + 80] = v
     buf[off + 81] = v >> 8
+
+@micropython.viper
+def atan2_mdeg(y: int, x: int) -> int:
+    # firmware/fixed.py atan2_mdeg step for step (CORDIC vectoring, 18 iterations on operands
+    # normalised to [2**26, 2**27), table in mdeg << 8); every value fits a 32-bit machine int
+    if x == 0 and y == 0:
+        return 0
+    z = 0
+    if x < 0:
+        if y >= 0:
+            t = y
+            y = 0 - x
+            x = t
+            z = 23040000
+        else:
+            t = 0 - y
+            y = x
+            x = t
+            z = -23040000
+    m = x
+    if y > m:
+        m = y
+    elif 0 - y > m:
+        m = 0 - y
+    while m >= 0x8000000:
+        m >>= 1
+        x >>= 1
+        y >>= 1
+    while m < 0x4000000:
+        m <<= 1
+        x <<= 1
+        y <<= 1
+    tab = ptr32(_ATAN_TAB)
+    i = 0
+    while i < 18:
+        if y > 0:
+            t = x + (y >> i)
+            y = y - (x >> i)
+            z += tab[i]
+        else:
+            t = x - (y >> i)
+            y = y + (x >> i)
+            z -= tab[i]
+        x = t
+        i += 1
+    if z >= 0:
+        z = (z >> 8) + ((z >> 7) & 1)
+    else:
+        z = 0 - z
+        z = 0 - ((z >> 8) + ((z >> 7) & 1))
+    if z <= -180000:
+        return 180000
+    return z
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
 pack_record = None
+atan2_mdeg = None
 
 if HAVE_VIPER:
-    _ns = {}
+    from array import array
+
+    from firmware.fixed import ATAN_TAB
+
+    _ns = {"_ATAN_TAB": array("i", ATAN_TAB)}   # the one CORDIC table, as a buffer for ptr32
     exec(_VIPER_SOURCE, _ns)
     parity_even = _ns["parity_even"]
     pack_record = _ns["pack_record"]
+    atan2_mdeg = _ns["atan2_mdeg"]
     _ns = None

@@ -11,7 +11,12 @@
 from array import array
 
 from firmware.compat import const
-from firmware.fixed import atan2_mdeg
+from firmware.fixed import atan2_mdeg as _atan2_plain
+from firmware import kernels as _K
+
+# torso pitch from the quaternion: the viper CORDIC where the runtime has it (firmware/kernels.py,
+# bit-identical to firmware/fixed.py atan2_mdeg, tests/firmware/test_kernels.py)
+atan2_mdeg = _K.atan2_mdeg or _atan2_plain
 
 # Registers (FS §2).
 _SMPLRT_DIV = const(0x19)

@@ -219,9 +219,9 @@ def test_mul_milli_matches_exact_rounding():
 
 # --- angles ----------------------------------------------------------------------------------
 def test_atan2_table_matches_math_atan():
-    for i in range(len(F._ATAN_TAB)):
+    for i in range(len(F.ATAN_TAB)):
         ref = math.degrees(math.atan(2.0 ** -i)) * 1000 * 256
-        assert abs(F._ATAN_TAB[i] - ref) <= 0.5, i
+        assert abs(F.ATAN_TAB[i] - ref) <= 0.5, i
 
 
 def test_atan2_sampled_sweep_under_10_mdeg():

@@ -9,6 +9,8 @@ from firmware import kernels as K
 from firmware.compat import HAVE_VIPER
 from firmware.drivers import as5048a as ENC
 from firmware.drivers import sdlog as SD
+from firmware.drivers import mpu9250 as IMU
+from firmware import fixed as FX
 
 
 def _popcount(w):
@@ -22,6 +24,8 @@ def _popcount(w):
 def test_kernels_present_exactly_where_viper_is():
     assert (K.parity_even is not None) == HAVE_VIPER
     assert (K.pack_record is not None) == HAVE_VIPER
+    assert (K.atan2_mdeg is not None) == HAVE_VIPER
+    assert (IMU.atan2_mdeg is K.atan2_mdeg) == HAVE_VIPER
     # the drivers use the kernel where it exists
     assert (ENC.parity_ok is K.parity_even) == HAVE_VIPER
     assert (SD.pack_record is K.pack_record) == HAVE_VIPER
@@ -106,3 +110,26 @@ def test_pack_record_viper_equals_plain():
         SD.pack_record_plain(a, 5, rec)
         K.pack_record(b, 5, rec)
         assert a == b
+
+
+def _atan_args(n):
+    # edges (axes, quadrant borders, the normalisation bounds, the contract's 2**29) then
+    # pseudo-random pairs of every magnitude, both signs
+    e = (0, 1, -1, 2, -2, 3, 1000, -1000, 0x3FFFFFF, 0x4000000, -0x4000000, 0x7FFFFFF, 0x8000000,
+         -0x8000000, 0x1FFFFFFF, -0x1FFFFFFF, 0x20000000, -0x20000000, 123456789, -98765432)
+    for a in e:
+        for b in e:
+            yield a, b
+    rng = _Lcg(777)
+    for i in range(n):
+        shift = rng.u16() % 30
+        y = (rng.i32() >> 2) >> shift
+        x = (rng.i32() >> 2) >> (rng.u16() % 30)
+        yield y, x
+
+
+def test_atan2_viper_equals_plain():
+    if K.atan2_mdeg is None:
+        return
+    for y, x in _atan_args(5000):
+        assert K.atan2_mdeg(y, x) == FX.atan2_mdeg(y, x), (y, x)
