@@ -261,9 +261,6 @@ class DriverHw:
         self._bg_flags = 0             # set by background() (log backlog, BLE stream errors)
         self._link_errs = 0
         self._sd_lost = 0
-        for i in range(4):
-            # spread the encoders' interleaved DIAG reads over different ticks
-            encoders[i].set_diag_phase(i * encoders[i].diag_period // 4)
         # bound methods stored once: the tick must not create them
         self._drive_tick = drives.tick
         self._sd_append = sdlog.append

@@ -14,27 +14,59 @@ Device twins plug in behind them:
 * A UART is one end of a pair of byte FIFOs; the twin holds the other end (``UARTPair``).
 * CAN frames go through a ``CanAdapter`` that a CAN network object (python-can bus or an
   in-process hub) feeds; see ``hil_bench/links.py``.
+
+Twin time: every object has a ``clock`` (a scheduler.TwinClock, set by the bench).  Time spent
+inside a bus call that reaches twin code is added to it, so the scheduler can subtract it from
+the firmware's tick time.  A bus call made while the clock already runs (a chip-select edge
+inside an SPI call, frames delivered inside a CAN send) is not timed again.
 """
 
 from collections import deque
-from contextlib import nullcontext
+from time import perf_counter_ns as _perf_ns
 
-_NO_CLOCK = nullcontext()
+
+class _Untimed:
+    """The default ``clock``: times nothing (``depth`` stays >= 1, so no wrapper starts a timer;
+    ``with`` works too)."""
+
+    depth = 1
+    ns = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+_NO_CLOCK = _Untimed()
 
 
 def _peripheral(fn):
-    """A bus call is the simulated peripheral's time, not the firmware's: run it inside the
-    object's `clock` (a scheduler.TwinClock; nested entries count once)."""
+    """A bus call is the simulated peripheral's time, not the firmware's: add its duration to the
+    object's `clock` (nested calls count once).  The accounting is written out here instead of
+    `with self.clock:` because it runs tens of times per tick and a context manager costs more
+    than most of the calls it wraps (issue 7)."""
     def call(self, *args, **kwargs):
-        with self.clock:
+        clock = self.clock
+        if clock.depth:
             return fn(self, *args, **kwargs)
+        clock.depth = 1
+        t0 = _perf_ns()
+        try:
+            return fn(self, *args, **kwargs)
+        finally:
+            clock.ns += _perf_ns() - t0
+            clock.depth = 0
     call.__name__ = fn.__name__
     call.__doc__ = fn.__doc__
     return call
 
 
 class Pin:
-    """machine.Pin look-alike.  Listeners get (pin, old, new) on every level change."""
+    """machine.Pin look-alike.  Listeners get (pin, old, new) on every level change; they are
+    twin code (chip-select edges) and run on the pin's `clock`.  Reading or writing the level
+    itself is the look-alike's own trivial cost and is not timed."""
 
     IN = 0
     OUT = 1
@@ -46,15 +78,29 @@ class Pin:
         self.listeners = []
         self.clock = _NO_CLOCK
 
-    @_peripheral
     def value(self, v=None):
         if v is None:
             return self._v
         v = 1 if v else 0
-        if v != self._v:
-            old, self._v = self._v, v
+        if v == self._v:
+            return None
+        old, self._v = self._v, v
+        if not self.listeners:
+            return None
+        # the `_peripheral` accounting, written out: ~13 chip-select edges per tick
+        clock = self.clock
+        if clock.depth:
             for fn in self.listeners:
                 fn(self, old, v)
+            return None
+        clock.depth = 1
+        t0 = _perf_ns()
+        try:
+            for fn in self.listeners:
+                fn(self, old, v)
+        finally:
+            clock.ns += _perf_ns() - t0
+            clock.depth = 0
         return None
 
     def on(self):
@@ -76,47 +122,59 @@ class SPI:
         self.polarity = polarity
         self.phase = phase
         self.devices = []  # (cs_pin, device)
+        self._low = []     # the (cs_pin, device) entries whose chip select is low now
         self.contention = 0
         self.transactions = 0
         self.recorders = []  # callables (cs_name, mosi_bytes, miso_bytes) e.g. a VCD writer
         self.clock = _NO_CLOCK  # a scheduler.TwinClock: time inside twins is not firmware time
 
     def attach(self, cs, device):
-        """Wire `device` behind chip-select `cs` (active low)."""
-        self.devices.append((cs, device))
+        """Wire `device` behind chip-select `cs` (active low).
 
-        def edge(pin, old, new, device=device):
-            with self.clock:  # chip-select edges run twin code too: not firmware time
-                if new == 0:
-                    device.on_select()
-                else:
-                    device.on_deselect()
+        The edge listener runs on the pin's clock (twin code: not firmware time); a pin without
+        one gets the bus's clock here, so set the bus's clock first (the bench does)."""
+        entry = (cs, device)
+        self.devices.append(entry)
+        if cs.clock is _NO_CLOCK:
+            cs.clock = self.clock
+        low = self._low
+        if cs.value() == 0:
+            low.append(entry)
+
+        def edge(pin, old, new):
+            # `_low` follows the edges, so a transfer finds the selected chip without polling
+            # every chip-select pin
+            if new == 0:
+                low.append(entry)
+                device.on_select()
+            else:
+                low.remove(entry)
+                device.on_deselect()
 
         cs.listeners.append(edge)
         return device
 
-    def _selected(self):
-        sel = [(cs, d) for cs, d in self.devices if cs.value() == 0]
-        if len(sel) > 1:
-            self.contention += 1
-            return None
-        return sel[0] if sel else None
-
     @_peripheral
     def write_readinto(self, wbuf, rbuf):
         n = len(wbuf)
-        sel = self._selected()
-        if sel is None:
-            out = b"\xff" * n
-        else:
-            with self.clock:
-                out = bytes(sel[1].exchange(bytes(wbuf)))
+        mosi = bytes(wbuf)
+        low = self._low
+        if len(low) == 1:
+            sel = low[0]
+            out = sel[1].exchange(mosi)
             if len(out) != n:
                 raise RuntimeError("twin returned %d bytes for a %d-byte transfer" % (len(out), n))
+        else:
+            if low:
+                self.contention += 1    # more than one chip selected: a wiring fault
+            sel = None
+            out = b"\xff" * n          # nobody drives MISO: pulled up
         rbuf[:n] = out
         self.transactions += 1
-        for rec in self.recorders:
-            rec(sel[0].name if sel else "", bytes(wbuf), out)
+        if self.recorders:
+            out = bytes(out)
+            for rec in self.recorders:
+                rec(sel[0].name if sel else "", mosi, out)
 
     def write(self, buf):
         scratch = bytearray(len(buf))
@@ -209,13 +267,14 @@ class CanAdapter:
         self.sent = 0
         self.clock = _NO_CLOCK
 
+    @_peripheral
     def send(self, data, id, timeout=0, rtr=False):
+        # timed as a whole: the network delivers the frame (and the drives' answers) right here
         if self.bus_off:
             raise OSError(5, "bus off")
         self.sent += 1
         if self.network is not None:
-            with self.clock:
-                self.network.transmit(id, bytes(data), self)
+            self.network.transmit(id, bytes(data), self)
 
     def deliver(self, can_id, data):
         if len(self.rxq) >= self.rx_depth:

@@ -47,20 +47,21 @@ class CanNetwork:
         if self.bus_fault:
             self.dropped += 1
             return
-        self._queue.append((can_id, bytes(data), sender))
+        queue = self._queue
+        queue.append((can_id, bytes(data), sender))
         if self._busy:
             return
         self._busy = True
         try:
-            while self._queue:
-                cid, d, src = self._queue.popleft()
+            while queue:
+                cid, d, src = queue.popleft()
                 self.frames += 1
                 for fn in self.listeners:
                     fn(self.time_s, cid, d, src)
                 for ep in self.endpoints:
-                    if ep is src or getattr(ep, "bus_off", False):
-                        continue          # a bus-off controller neither sends nor receives
-                    ep.deliver(cid, d)
+                    # a bus-off controller neither sends nor receives
+                    if ep is not src and not getattr(ep, "bus_off", False):
+                        ep.deliver(cid, d)
         finally:
             self._busy = False
 
@@ -92,7 +93,13 @@ class CanNetwork:
 
 
 class CanRecorder:
-    """A hub listener writing every frame with can.Logger; timestamps = the hub's time_s."""
+    """A hub listener writing every frame with can.Logger; timestamps = the hub's time_s.
+
+    Frames are kept as (t, id, data) and handed to can.Logger in batches of FLUSH_EVERY (and at
+    close): python-can still writes every line, so the file is exactly what it writes frame by
+    frame, while the 1 kHz loop only appends a tuple (issue 7: ~7 frames per tick)."""
+
+    FLUSH_EVERY = 4096
 
     def __init__(self, network, path):
         import can
@@ -102,16 +109,27 @@ class CanRecorder:
         self.path = str(path)
         self.logger = can.Logger(self.path)
         self.count = 0
+        self._pending = []
 
     def __call__(self, t, can_id, data, sender):
-        msg = self._can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=False,
-                                data=data, dlc=len(data), channel=self.network.name)
-        self.logger.on_message_received(msg)
+        self._pending.append((t, can_id, data))
         self.count += 1
+        if len(self._pending) >= self.FLUSH_EVERY:
+            self.flush()
+
+    def flush(self):
+        """Write the buffered frames now."""
+        message, channel = self._can.Message, self.network.name
+        write = self.logger.on_message_received
+        for t, can_id, data in self._pending:
+            write(message(timestamp=t, arbitration_id=can_id, is_extended_id=False, data=data,
+                          dlc=len(data), channel=channel))
+        self._pending.clear()
 
     def close(self):
         if self in self.network.listeners:
             self.network.listeners.remove(self)
+        self.flush()
         self.logger.stop()
 
 

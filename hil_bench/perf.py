@@ -88,6 +88,8 @@ def _stack(res, with_fw):
 
 def tick_figures(repeats):
     unix = run_perf("micropython-unix", "ticks", repeats)
+    # the same with the viper kernels off (plain twins only, as on the WebAssembly port)
+    plain = run_perf("micropython-unix", "ticks", max(1, min(repeats, 3)), "plain")
     cpy = run_perf("cpython", "ticks", max(1, min(repeats, 3)))
     res = {
         "method": "docs/performance.md 'Method': per repeat nearest-rank percentiles of every "
@@ -99,6 +101,11 @@ def tick_figures(repeats):
             "drivers": _stack(unix, True),
             "loopback": _stack(unix, False),
             "stub_costs_ns": unix["stub_costs_ns"],
+            "kernels": unix["drivers"]["kernels"],
+        },
+        "micropython_unix_plain": {
+            "drivers": _stack(plain, True),
+            "note": "viper kernels off (firmware/kernels.py plain twins), same session",
         },
         "cpython": {
             "drivers": _stack(cpy, True),
@@ -141,19 +148,24 @@ def _cpu_model():
     return platform.machine()
 
 
-def mcu_estimate(p99_us):
+def mcu_estimate(p99_us, viper_us=0.0):
+    """Board tick estimate: the bytecode part of the unix p99 times the board's bytecode factor,
+    the time inside viper kernels (viper_us per tick, measured) times the viper factor."""
+    byte_us = max(0.0, p99_us - viper_us)
     out = {"basis": "unix-port p99 of the drivers-stack firmware share (per-tick minimum over "
-                    "repeats) = %.2f us, times the board factors of docs/performance.md" % p99_us}
+                    "repeats) = %.2f us, of which %.2f us in viper kernels; bytecode part times "
+                    "the board factors of docs/performance.md, the viper part times %dx (M4 "
+                    "figure, used for every board: conservative)" % (p99_us, viper_us,
+                                                                     VIPER_FACTOR_M4)}
     for board, k in BOARD_FACTORS.items():
-        est = p99_us * k
+        est = byte_us * k + viper_us * VIPER_FACTOR_M4
         out[board] = {"factor": k, "tick_p99_us": round(est, 1),
                       "budget_share": round(est / BUDGET_US, 3)}
+    pyb = out["pybv11_stm32f405_168mhz"]["tick_p99_us"]
     out["target"] = {"board": "pybv11_stm32f405_168mhz", "tick_p99_us_max": TARGET_PYBV11_US,
                      "unix_p99_us_needed": round(TARGET_PYBV11_US / BOARD_FACTORS[
                          "pybv11_stm32f405_168mhz"], 2),
-                     "met": p99_us * BOARD_FACTORS["pybv11_stm32f405_168mhz"] <= TARGET_PYBV11_US}
-    out["viper_factor_m4_note"] = ("viper/native code runs up to %dx slower on the M4 than on the "
-                                   "unix port (no viper kernel in the tick yet)" % VIPER_FACTOR_M4)
+                     "met": pyb <= TARGET_PYBV11_US}
     return out
 
 
@@ -238,6 +250,8 @@ def table(results):
     row("tick unix    drivers, firmware share", u["drivers"], "firmware_us")
     row("tick unix    drivers, raw (with stubs)", u["drivers"], "raw_us")
     row("tick unix    stubs' share (cost model)", u["drivers"], "stub_us")
+    row("tick unix    drivers, viper kernels off", results["tick_us"]["micropython_unix_plain"][
+        "drivers"], "firmware_us")
     row("tick unix    loopback stack", u["loopback"], "raw_us")
     row("tick cpython drivers, firmware share", c["drivers"], "firmware_us")
     row("tick cpython loopback stack", c["loopback"], "raw_us")
@@ -254,6 +268,11 @@ def table(results):
     cal = results["calibration"]
     lines.append("calibration: misc_pystone %.0f us on the unix port (%s), %.0f us on CPython"
                  % (cal["micropython_unix_us"], cal["cpu_model"], cal["cpython_us"]))
+    k = u["kernels"]
+    if k.get("have_viper"):
+        lines.append("viper kernels: %.2f us per tick inside them (%s ns per call; calls per tick %s)"
+                     % (k["viper_us_per_tick"], k["per_call_ns"],
+                        {n: round(v, 2) for n, v in k["calls_per_tick"].items()}))
     for board, e in results["mcu_estimate_us"].items():
         if isinstance(e, dict) and "factor" in e:
             lines.append("mcu_estimate %-26s x%-4d p99 %9.1f us  = %5.1f x the 1 ms budget"
@@ -301,6 +320,7 @@ def main(argv=None):
     # cost what they would with a heap of that size, not of the 64 MiB timing heap
     bg = run_perf("micropython-unix", "background", heap=BG_HEAP)["background"]
     p99 = ticks["micropython_unix"]["drivers"]["firmware_us_per_tick_min"]["p99"]
+    viper_us = ticks["micropython_unix"]["kernels"].get("viper_us_per_tick", 0.0)
     if a.no_bench:
         bench = {"realtime_factor": None, "realtime_jitter_us": None,
                  "reason": "skipped (--no-bench)"}
@@ -311,7 +331,7 @@ def main(argv=None):
         "generated_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "tick_us": ticks,
         "calibration": calibration,
-        "mcu_estimate_us": mcu_estimate(p99),
+        "mcu_estimate_us": mcu_estimate(p99, viper_us),
         "background_us": bg,
         "alloc_bytes_per_tick": bg["alloc_bytes_per_tick"],
         "heap_peak_bytes": bg["heap_live_peak_bytes"],

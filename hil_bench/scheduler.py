@@ -28,22 +28,24 @@ GC_EVERY_TICKS = 1000  # the host's garbage collector runs in the background slo
 class TwinClock:
     """Accumulates wall time spent inside device twins, so it can be excluded from firmware time.
 
-    Buses wrap every twin call in `with clock:`; nested entries count once."""
+    The buses time their calls into it (hil_bench/buses.py `_peripheral`, written out there for
+    speed); other code uses `with clock:`.  `depth` > 0 while the clock runs: nested entries
+    count once."""
 
     def __init__(self):
         self.ns = 0
-        self._depth = 0
+        self.depth = 0
         self._t0 = 0
 
     def __enter__(self):
-        if self._depth == 0:
+        if self.depth == 0:
             self._t0 = time.perf_counter_ns()
-        self._depth += 1
+        self.depth += 1
         return self
 
     def __exit__(self, *exc):
-        self._depth -= 1
-        if self._depth == 0:
+        self.depth -= 1
+        if self.depth == 0:
             self.ns += time.perf_counter_ns() - self._t0
         return False
 

@@ -286,12 +286,6 @@ class AS5048A:
         self._apply_diag(d)
         return d & _DATA
 
-    def set_diag_phase(self, offset):
-        """Delay the next interleaved DIAG read by `offset` calls (background).  The hardware
-        layer gives each encoder on the bus a different phase, so their DIAG reads fall in
-        different ticks instead of all four in one (docs/performance.md: the p99 tick)."""
-        self._diag_left = offset % self.diag_period if self.diag_period > 0 else 0
-
     def set_zero(self, count, sign=1):
         """Software zero: angle_mdeg() is (count - zero) * sign in mdeg (never burns OTP)."""
         self.zero = count & _DATA

@@ -57,7 +57,7 @@ _READABLE = (REG_ERROR, REG_PROG, REG_ZERO_HI, REG_ZERO_LO, REG_DIAG, REG_MAGNIT
 
 def parity_bit(w):
     """1 if the word has an odd number of ones (so PAR must be set to make it even)."""
-    return bin(w & 0xFFFF).count("1") & 1
+    return (w & 0xFFFF).bit_count() & 1
 
 
 def with_parity(w):
@@ -130,10 +130,14 @@ class AS5048ATwin:
             return 255
         return max(0, min(255, int(round(128 - 64 * math.log2(self.field)))))
 
+    def _ocf(self):
+        """Offset compensation finished (FS §7/§11)."""
+        return self.now() - self._t_power >= self.ocf_delay_s
+
     def diag_word(self):
         agc = self.agc()
         d = agc
-        if self.now() - self._t_power >= self.ocf_delay_s:
+        if self._ocf():
             d |= 0x0100  # OCF
         if self._lost():
             d |= 0x0200  # COF
@@ -155,7 +159,7 @@ class AS5048ATwin:
         """Angle register: quantised shaft angle minus the zero position (FS §5/§11)."""
         if self.stuck_count is not None:
             return self.stuck_count & _DATA
-        if self._lost() or not (self.diag_word() & 0x0100):
+        if self._lost() or not self._ocf():  # the OCF bit of diag_word(), without the AGC
             # COF: output keeps the last valid angle; before OCF the angle is invalid (0 here)
             return self.last_valid if self.last_valid is not None else 0
         raw = self.true_angle_deg() * self.COUNTS / 360.0

@@ -1,7 +1,11 @@
 """CiA 402 hip servo drive twin on the bench CAN hub (cyclic synchronous torque).
 
-Wire authority: shared/reference/cia402_canopen.md ("FS §n"); every frame is encoded and
-decoded with cantools from hil_bench/dbc/phoenix.dbc, the same database the host tools use.
+Wire authority: shared/reference/cia402_canopen.md ("FS §n"); frames are encoded and decoded
+with cantools from hil_bench/dbc/phoenix.dbc, the same database the host tools use, except the
+cyclic PDOs (RPDO1 in, TPDO1/TPDO2 out, ~5 frames per 1 ms tick), which go through the struct
+layouts `RPDO1`, `TPDO1`, `TPDO2` below: cantools costs ~8 us per frame, a large share of a
+bench tick (issue 7).  tests/host/test_cia402_twin.py checks those layouts bit for bit against
+cantools with the DBC.
 Domain: seed §2.3 (BLDC + 100:1 harmonic drive, 41.9 N·m continuous, 152 N·m peak at the output)
 and seed §2.5 "Amplifiers" (the drive closes the current loop: the controller sees a torque
 source with a small lag).
@@ -31,6 +35,7 @@ a knob of the network / the master's adapter (hil_bench/can_network.py).
 import math
 import os
 import random
+import struct
 
 import cantools
 
@@ -80,6 +85,13 @@ TPDO1_MAP = [0x60410010, 0x60770010, 0x60610008]
 TPDO2_MAP = [0x60640020, 0x606C0020]
 _SIZES = {"u8": 1, "i8": 1, "u16": 2, "i16": 2, "u32": 4, "i32": 4}
 
+# The cyclic PDOs as the DBC lays them out (little-endian, byte-aligned, scale 1, offset 0):
+# the fast path for cantools (see the module docstring; checked against cantools in the tests).
+# Out-of-range values raise struct.error where cantools would raise EncodeError.
+RPDO1 = struct.Struct("<Hh")     # controlword u16, target_torque i16 (permille)
+TPDO1 = struct.Struct("<Hhb")    # statusword u16, torque_actual i16 (permille), modes_display i8
+TPDO2 = struct.Struct("<ii")     # position_actual i32 (inc), velocity_actual i32 (inc/s)
+
 
 class _Entry:
     __slots__ = ("kind", "access", "value", "default")
@@ -89,6 +101,10 @@ class _Entry:
 
 
 class Cia402Drive:
+    # CanNetwork.set_bus_off(drive, True) takes the drive off the bus like an adapter; a class
+    # attribute so the hub's per-frame check does not miss (a missing attribute is slow)
+    bus_off = False
+
     def __init__(self, network, node_id, rated_torque_mNm=419, gear=100, peak_output_nm=152.0,
                  tau_current_s=0.5e-3, pos_per_rev=409600, seed=0, dbc=None, name=None):
         self.node_id = node_id
@@ -281,7 +297,8 @@ class Cia402Drive:
         elif can_id == 0x200 + n:
             if self.nmt == OPERATIONAL and self._pdo_valid(0x1400, 0x1600, RPDO1_MAP):
                 if len(data) == 4:
-                    self._rpdo_latched = self._m[can_id].decode(data, decode_choices=False)
+                    cw, torque = RPDO1.unpack(data)
+                    self._rpdo_latched = {"controlword": cw, "target_torque": torque}
                     self.rpdos += 1
                     self._rpdo_age_s = 0.0
 
@@ -302,10 +319,13 @@ class Cia402Drive:
             self._boot()
 
     def _pdo_valid(self, comm, mapping, layout):
-        if self._get(comm, 1) & 0x80000000:
+        od = self.od
+        if od[(comm, 1)].value & 0x80000000 or od[(mapping, 0)].value != len(layout):
             return False
-        n = self._get(mapping, 0)
-        return [self._get(mapping, s) for s in range(1, n + 1)] == layout
+        for s, entry in enumerate(layout, 1):
+            if od[(mapping, s)].value != entry:
+                return False
+        return True
 
     def _on_sync(self):
         self.syncs += 1
@@ -331,11 +351,10 @@ class Cia402Drive:
                 self.tpdos_dropped += 1
                 continue
             if fid == 0x180:
-                sig = {"statusword": self._get(0x6041), "torque_actual": self._get(0x6077),
-                       "modes_display": self._get(0x6061)}
+                data = TPDO1.pack(self._get(0x6041), self._get(0x6077), self._get(0x6061))
             else:
-                sig = {"position_actual": self._get(0x6064), "velocity_actual": self._get(0x606C)}
-            self._send(fid + self.node_id, sig)
+                data = TPDO2.pack(self._get(0x6064), self._get(0x606C))
+            self.network.transmit(fid + self.node_id, data, self)
             self.tpdos_sent += 1
 
     def _update_objects(self):

@@ -291,9 +291,17 @@ class TMC5130Twin:
             return
         n = max(1, int(round(dt_s / self.substep_s)))
         h = dt_s / n
+        ramp = self._ramp()
         for _ in range(n):
-            self._substep(h)
+            self._substep(h, ramp)
         self.time_s += dt_s
+
+    def _ramp(self):
+        """The ramp registers in physical units for one advance(): registers only change over
+        SPI, between advances, so the 50 substeps of a 1 ms advance share them (bench speed)."""
+        return (self.regs.get(RAMPMODE, 0), self._vel(VSTART), self._vel(VSTOP), self._vel(V1),
+                self._vel(VMAX), self._acc(A1), self._acc(AMAX), self._acc(DMAX), self._acc(D1),
+                self.xtarget)
 
     def _stop_distance(self, s, vstop, v1, dmax, d1):
         """Distance to slow from speed s to VSTOP with DMAX above V1 and D1 below (FS §8)."""
@@ -305,16 +313,16 @@ class TMC5130Twin:
             return hi + max(0.0, (v1 * v1 - vstop * vstop) / (2 * d1))
         return max(0.0, (s * s - vstop * vstop) / (2 * d1))
 
-    def _substep(self, h):
-        mode = self.regs.get(RAMPMODE, 0)
+    def _substep(self, h, ramp):
+        mode = ramp[0]
         x0 = self.x
         self.stallguard = False
         if self.sg_stopped:
             self.v = 0.0
         elif mode == 0:
-            self._position_step(h)
+            self._position_step(h, ramp)
         elif mode in (1, 2):
-            self._velocity_step(h, 1.0 if mode == 1 else -1.0)
+            self._velocity_step(h, 1.0 if mode == 1 else -1.0, ramp)
         moved = self.x - x0
         if moved != 0.0:
             self.still_s = 0.0
@@ -332,22 +340,21 @@ class TMC5130Twin:
                 self.tang_usteps += moved
         else:
             self.still_s += h
-        reached = self.position_reached
+        # position_reached, with the advance's registers
+        reached = mode == 0 and self.v == 0.0 and int(round(self.x)) == ramp[9]
         if reached and not self._was_reached:
             self.ramp_latched |= RS_EVENT_POS_REACHED
         self._was_reached = reached
 
-    def _position_step(self, h):
-        vstart, vstop = self._vel(VSTART), self._vel(VSTOP)
-        v1, vmax = self._vel(V1), self._vel(VMAX)
-        a1, amax, dmax, d1 = self._acc(A1), self._acc(AMAX), self._acc(DMAX), self._acc(D1)
-        d = self.xtarget - self.x
+    def _position_step(self, h, ramp):
+        _mode, vstart, vstop, v1, vmax, a1, amax, dmax, d1, xtarget = ramp
+        d = xtarget - self.x
         if vmax <= 0:
             self.v = 0.0
             return
         if self.v == 0.0:
             if abs(d) < 0.5:
-                self.x = float(self.xtarget)
+                self.x = float(xtarget)
                 return
             self.v = vstart if d > 0 else -vstart
         s = abs(self.v)
@@ -374,14 +381,14 @@ class TMC5130Twin:
                 s = max(s - amax * h, vmax)
         step = s * h
         if d * sign > 0 and step >= abs(d):
-            self.x = float(self.xtarget)        # arrive: stop at XTARGET (FS §8)
+            self.x = float(xtarget)             # arrive: stop at XTARGET (FS §8)
             self.v = 0.0
             return
         self.x += sign * step
         self.v = sign * s
 
-    def _velocity_step(self, h, direction):
-        vmax, amax = self._vel(VMAX), self._acc(AMAX)
+    def _velocity_step(self, h, direction, ramp):
+        vmax, amax = ramp[4], ramp[6]
         target = direction * vmax
         if self.v < target:
             self.v = min(self.v + amax * h, target)

@@ -272,6 +272,7 @@ class DynamicPlant:
         self._b_torso = bid("torso")
         self._b_shank = [bid("shank_" + s) for s in _SIDES]
         self._s_shoulder = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "shoulder")
+        self._s_sole = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "sole_" + s) for s in _SIDES]
         self._knee_max = math.radians(_mm.KNEE_RANGE_DEG[1])
         self._geom_names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i)
                             for i in range(m.ngeom)]
@@ -439,11 +440,11 @@ class DynamicPlant:
             self._fall = (d.time, "torso pitch %.1f deg beyond %.0f deg" % (pitch,
                                                                            self.fall_torso_deg))
             return
-        for i in range(d.ncon):
-            con = d.contact[i]
-            g1, g2 = con.geom1, con.geom2
-            if g1 == self._g_floor or g2 == self._g_floor:
-                other = g2 if g1 == self._g_floor else g1
+        floor = self._g_floor
+        # the geom pairs as one list: a d.contact[i] wrapper per contact costs ~1 us (issue 7)
+        for g1, g2 in d.contact.geom.tolist():
+            if g1 == floor or g2 == floor:
+                other = g2 if g1 == floor else g1
                 if other not in self._foot_geoms:
                     self._fall = (d.time, "%s touches the floor" % self._geom_names[other])
                     return
@@ -485,10 +486,9 @@ class DynamicPlant:
             return c
         m, d = self.model, self.data
         forces = {g: 0.0 for g in self._foot_geoms}
-        for i in range(d.ncon):
-            con = d.contact[i]
-            g = con.geom2 if con.geom1 == self._g_floor else (
-                con.geom1 if con.geom2 == self._g_floor else -1)
+        floor = self._g_floor
+        for i, (g1, g2) in enumerate(d.contact.geom.tolist()):
+            g = g2 if g1 == floor else (g1 if g2 == floor else -1)
             if g in forces:
                 mujoco.mj_contactForce(m, d, i, self._force6)
                 forces[g] += self._force6[0]
@@ -507,8 +507,7 @@ class DynamicPlant:
 
     def foot_position_m(self, leg):
         """(x, z) of the sole point under the ankle (shank axis)."""
-        p = self.data.site_xpos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE,
-                                                  "sole_" + _SIDES[leg])]
+        p = self.data.site_xpos[self._s_sole[leg]]
         return float(p[0]), float(p[2])
 
     def pelvis_position_m(self):

@@ -325,17 +325,3 @@ def test_mdeg_attribute_follows_reads_and_zero():
             enc.set_zero(z, sg)
         assert enc.mdeg == enc.angle_mdeg(), (i, enc.count)
 
-
-def test_diag_phase_moves_the_interleaved_diag_read():
-    # 0-based read() calls that carry the extra DIAG frames (2 frames instead of 1), per phase
-    for phase, expect in ((0, [0, 50]), (7, [7, 57]), (57, [7, 57])):
-        bus, cs, stub, enc = make(angle=1000)
-        enc.read()                     # prime the pipeline (a first call sends an extra frame)
-        enc.set_diag_phase(phase)
-        seen = []
-        for k in range(100):
-            before = bus.transfers
-            enc.read()
-            if bus.transfers - before > 1:
-                seen.append(k)
-        assert seen == expect, (phase, seen)

@@ -2,8 +2,11 @@
 the firmware master (firmware/drivers/can_drive.py) against the twins: bring-up, CST torque path
 (seed §2.3), feedback, and every fault knob detected / counted / flagged / recovered."""
 import math
+import random
+import struct
 
 import can
+import cantools
 import pytest
 
 from firmware.drivers import can_drive as C
@@ -298,6 +301,107 @@ def test_record_to_asc_and_decode(tmp_path):
         assert len(msg.data) == m.length
         db.decode_message(msg.arbitration_id, msg.data)
     assert msgs[-1].timestamp == pytest.approx(b.frames[-1][0], abs=1e-3)
+
+
+def test_buffered_recorder_writes_what_python_can_writes_frame_by_frame(tmp_path):
+    """CanRecorder hands frames to can.Logger in batches (issue 7); the file must be the one
+    can.Logger writes when it gets every frame as it happens (the date line aside)."""
+    b = Bench()
+    rec = b.net.record(tmp_path / "batched.asc")
+    rec.FLUSH_EVERY = 7                      # several flushes, one of them partial at close
+    ref = can.Logger(str(tmp_path / "direct.asc"))
+    b.net.listeners.append(lambda t, i, d, s: ref.on_message_received(can.Message(
+        timestamp=t, arbitration_id=i, is_extended_id=False, data=d, dlc=len(d),
+        channel=b.net.name)))
+    b.up()
+    b.step(5000, -5000, n=30)
+    rec.close()
+    ref.stop()
+    batched = (tmp_path / "batched.asc").read_text().splitlines()
+    direct = (tmp_path / "direct.asc").read_text().splitlines()
+    assert batched[0].startswith("date ") and direct[0].startswith("date ")
+    assert len(batched) > 100 and batched[1:] == direct[1:]
+
+
+# --- the struct fast path for the cyclic PDOs against cantools (the reference) ----------------
+
+def _extremes_and_random(rng, lo, hi, n):
+    edges = [lo, hi, 0, -1 if lo < 0 else 1, lo + 1, hi - 1]
+    return edges + [rng.randint(lo, hi) for _ in range(n)]
+
+
+@pytest.mark.parametrize("node", [1, 2])
+def test_pdo_struct_layouts_match_cantools_bit_for_bit(node):
+    """RPDO1 / TPDO1 / TPDO2 go through struct on the bench's hot path instead of cantools:
+    over extremes and thousands of random values, every encoding equals cantools' encode with
+    hil_bench/dbc/phoenix.dbc, and every decoding equals cantools' decode (types included)."""
+    db = cantools.database.load_file(D.DBC_PATH)
+    rng = random.Random(402 + node)
+    tpdo1 = db.get_message_by_frame_id(0x180 + node)
+    tpdo2 = db.get_message_by_frame_id(0x280 + node)
+    rpdo1 = db.get_message_by_frame_id(0x200 + node)
+    n = 3000
+    for sw, tq, md in zip(_extremes_and_random(rng, 0, 0xFFFF, n),
+                          _extremes_and_random(rng, -0x8000, 0x7FFF, n),
+                          _extremes_and_random(rng, -0x80, 0x7F, n)):
+        assert D.TPDO1.pack(sw, tq, md) == tpdo1.encode(
+            {"statusword": sw, "torque_actual": tq, "modes_display": md})
+    for pos, vel in zip(_extremes_and_random(rng, -2 ** 31, 2 ** 31 - 1, n),
+                        _extremes_and_random(rng, -2 ** 31, 2 ** 31 - 1, n)):
+        assert D.TPDO2.pack(pos, vel) == tpdo2.encode({"position_actual": pos,
+                                                       "velocity_actual": vel})
+    for cw, tt in zip(_extremes_and_random(rng, 0, 0xFFFF, n),
+                      _extremes_and_random(rng, -0x8000, 0x7FFF, n)):
+        data = rpdo1.encode({"controlword": cw, "target_torque": tt})
+        assert D.RPDO1.pack(cw, tt) == data
+    for _ in range(n):                           # decoding: any 4 bytes on the wire
+        data = bytes(rng.randrange(256) for _ in range(4))
+        ref = rpdo1.decode(data, decode_choices=False)
+        got = D.RPDO1.unpack(data)
+        assert got == (ref["controlword"], ref["target_torque"])
+        assert [type(x) for x in got] == [type(ref[k]) for k in ("controlword", "target_torque")]
+    # out of range: both refuse (cantools with EncodeError, struct with struct.error)
+    for bad in ({"statusword": 0x10000, "torque_actual": 0, "modes_display": 0},
+                {"statusword": 0, "torque_actual": 0x8000, "modes_display": 0},
+                {"statusword": 0, "torque_actual": 0, "modes_display": 128}):
+        with pytest.raises(cantools.database.EncodeError):
+            tpdo1.encode(bad)
+        with pytest.raises(struct.error):
+            D.TPDO1.pack(bad["statusword"], bad["torque_actual"], bad["modes_display"])
+
+
+def test_twin_pdo_frames_decode_with_cantools_to_the_object_dictionary():
+    """On the bus: every TPDO the twin sends decodes with cantools to the object dictionary
+    values it was sent from, and RPDOs sent with cantools' encoding land in the twin."""
+    b = Bench()
+    db = load_dbc()
+    b.up()
+    seen = 0
+    for k in range(200):
+        b.d[0].set_feedback(37.0 * math.sin(k / 30.0), 250.0 * math.cos(k / 30.0))
+        start = len(b.frames)
+        b.step(500 * (k % 7) - 1500, -200, n=1)
+        for _t, fid, data in b.frames[start:]:
+            if fid in (0x181, 0x281):
+                sig = db.decode_message(fid, data, decode_choices=False)
+                od = b.d[0].od
+                if fid == 0x181:
+                    assert sig == {"statusword": od[(0x6041, 0)].value,
+                                   "torque_actual": od[(0x6077, 0)].value,
+                                   "modes_display": od[(0x6061, 0)].value}
+                else:
+                    assert sig == {"position_actual": od[(0x6064, 0)].value,
+                                   "velocity_actual": od[(0x606C, 0)].value}
+                seen += 1
+    assert seen >= 300
+    start = len(b.frames)
+    b.step(30000, -20000, n=1)
+    for node in (1, 2):
+        rpdo = [d for _t, fid, d in b.frames[start:] if fid == 0x200 + node]
+        sig = db.decode_message(0x200 + node, rpdo[-1], decode_choices=False)
+        assert sig["target_torque"] != 0
+        assert b.d[node - 1].od[(0x6071, 0)].value == sig["target_torque"]
+        assert b.d[node - 1].od[(0x6040, 0)].value == sig["controlword"]
 
 
 def test_python_can_virtual_bridge():
