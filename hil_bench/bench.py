@@ -49,6 +49,7 @@ DRIVE_NODES = (1, 2)
 # firmware/board.py uses on the pyboard (192 KiB RAM).
 SD_RING_BLOCKS = 96
 SD_STALL_PROB = 0.002        # per block write
+CAN_LOG_DRAIN_PER_TICK = 32  # CAN recorder: frames written per tick (~7 arrive per tick)
 
 
 class FirmwareClock:
@@ -236,6 +237,8 @@ class Bench:
             self.fw_clock.new_tick()
             if self.can_bridge is not None:
                 self.can_bridge.pump()
+            if self.can_recorder is not None:
+                self.can_recorder.drain(CAN_LOG_DRAIN_PER_TICK)
             for fn in self.tick_listeners:
                 fn(self)
 

@@ -95,9 +95,11 @@ class CanNetwork:
 class CanRecorder:
     """A hub listener writing every frame with can.Logger; timestamps = the hub's time_s.
 
-    Frames are kept as (t, id, data) and handed to can.Logger in batches of FLUSH_EVERY (and at
-    close): python-can still writes every line, so the file is exactly what it writes frame by
-    frame, while the 1 kHz loop only appends a tuple (issue 7: ~7 frames per tick)."""
+    Frames are kept as (t, id, data) and handed to can.Logger by drain() (the bench drains a
+    few per tick, outside the firmware's tick), at FLUSH_EVERY if nobody drains, and at close:
+    python-can still writes every line, so the file is exactly what it writes frame by frame,
+    while the CAN send path inside the tick only appends a tuple (issue 7: ~7 frames per
+    tick)."""
 
     FLUSH_EVERY = 4096
 
@@ -119,12 +121,24 @@ class CanRecorder:
 
     def flush(self):
         """Write the buffered frames now."""
+        self.drain(len(self._pending))
+
+    def drain(self, max_frames):
+        """Write up to max_frames of the oldest buffered frames.  The bench calls this once per
+        tick outside the firmware's tick, so the file is written a few frames at a time and no
+        single tick carries a 4096-frame batch (a 16 ms stall, issue 7 real-time jitter)."""
+        pending = self._pending
+        n = min(max_frames, len(pending))
+        if n <= 0:
+            return 0
         message, channel = self._can.Message, self.network.name
         write = self.logger.on_message_received
-        for t, can_id, data in self._pending:
+        for i in range(n):
+            t, can_id, data = pending[i]
             write(message(timestamp=t, arbitration_id=can_id, is_extended_id=False, data=data,
                           dlc=len(data), channel=channel))
-        self._pending.clear()
+        del pending[:n]
+        return n
 
     def close(self):
         if self in self.network.listeners:

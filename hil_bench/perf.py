@@ -35,6 +35,8 @@ BOARD_FACTORS = {
 }
 VIPER_FACTOR_M4 = 250
 BUDGET_US = 1000
+LOAD_PROCS = os.cpu_count() or 2     # background load during the real-time run
+LOAD_LOOP = "while True: pass"
 TARGET_PYBV11_US = 500
 
 
@@ -205,17 +207,31 @@ def bench_cli(realtime_s):
         d2 = os.path.join(tmp, "realtime")
         cmd = [sys.executable, "-m", "hil_bench", "run", "--realtime", "--duration",
                str(realtime_s), "--out", d2, "--quiet"]
-        r = subprocess.run(_pin() + cmd, cwd=ROOT, capture_output=True, text=True,
-                           timeout=realtime_s * 5 + 600)
+        # "with other load present" (issue 7): one busy-loop process per CPU, at normal
+        # priority, for the whole real-time run
+        load = [subprocess.Popen([sys.executable, "-c", LOAD_LOOP]) for _ in range(LOAD_PROCS)]
+        try:
+            r = subprocess.run(_pin() + cmd, cwd=ROOT, capture_output=True, text=True,
+                               timeout=realtime_s * 5 + 600)
+        finally:
+            for p in load:
+                p.kill()
+                p.wait()
         rep = _report(d2)
         if rep is None:
             res["reason"] = "real-time bench run failed (rc %d): %s" % (r.returncode, _tail(r))
             return res
         dl = rep.get("deadline", {})
         jit = dl.get("jitter_us", {})
-        res["realtime_jitter_us"] = {"p99": jit.get("p99"), "max": jit.get("max"),
+        ticks = max(1, rep.get("ticks") or 1)
+        res["realtime_jitter_us"] = {"p50": jit.get("p50"), "p99": jit.get("p99"),
+                                     "max": jit.get("max"),
                                      "overrun_rate": dl.get("overrun_rate"),
+                                     "late_start_rate": round(dl.get("late_starts", 0) / ticks, 5),
                                      "duration_s": realtime_s, "sim_s": rep.get("sim_s"),
+                                     "rt_policy": rep.get("rt_policy"),
+                                     "load": "%d busy-loop processes (SCHED_OTHER) during the run"
+                                             % LOAD_PROCS,
                                      "run_rc": r.returncode}
         if not jit:
             res["reason"] = "report.json of the --realtime run has no deadline.jitter_us"

@@ -376,6 +376,7 @@ def build_report(sc, b, runner, m, image, plant, seed, realtime):
         "realtime_factor": sched["realtime_factor"],
         "time_split_s": sched["time_split_s"],
         "deadline": sched["deadline"],
+        "rt_policy": sched.get("rt_policy"),
         "fsm": {"visited": m.visited, "transitions": [list(x) for x in m.transitions],
                 "final_state": b.state_name, "faults": int(b.loop.fault_bits)},
         "gait": {

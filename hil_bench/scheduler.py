@@ -18,11 +18,13 @@ MicroPython (`make alloc-check`).
 """
 
 import gc
+import os
 import time
 
 import numpy as np
 
 GC_EVERY_TICKS = 1000  # the host's garbage collector runs in the background slot, see run()
+RT_PRIORITY = 50       # SCHED_FIFO priority of a --realtime run (1..99; above every normal task)
 
 
 class TwinClock:
@@ -98,6 +100,45 @@ def _percentiles(a):
     }
 
 
+def enter_realtime_policy(priority=RT_PRIORITY):
+    """Real time on a shared host: ask Linux for SCHED_FIFO at `priority`, so ordinary processes
+    (other people's jobs on this 2-core machine) cannot delay a tick start; a FIFO task that
+    sleeps most of each period leaves them the rest.  Also lock the process's memory (mlockall)
+    so no page fault lands in a tick.  Returns a description of what was granted; without the
+    privilege (CAP_SYS_NICE) it stays SCHED_OTHER and says so."""
+    got = []
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        got.append("SCHED_FIFO %d" % priority)
+    except (AttributeError, OSError) as e:
+        got.append("SCHED_OTHER (SCHED_FIFO refused: %s)" % getattr(e, "strerror", e))
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(3) == 0:          # MCL_CURRENT | MCL_FUTURE
+            got.append("mlockall")
+        else:
+            got.append("no mlockall (errno %d)" % ctypes.get_errno())
+    except (OSError, AttributeError):
+        got.append("no mlockall")
+    return ", ".join(got)
+
+
+def leave_realtime_policy():
+    """Back to SCHED_OTHER and unlocked memory after a real-time run."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).munlockall()
+    except (OSError, AttributeError):
+        pass
+
+
 class Scheduler:
     """Runs `firmware_tick()` at 1 kHz against `world_step(dt_s)` (plant + device time).
 
@@ -108,7 +149,8 @@ class Scheduler:
     """
 
     PERIOD_S = 0.001
-    SPIN_S = 0.0002  # real time: sleep until this long before the deadline, then spin
+    SPIN_S = 0.0004  # real time: sleep until this long before the deadline, then spin (a VM
+    #                  wakes a sleeping SCHED_FIFO thread up to ~300 us late: measured, issue 7)
 
     def __init__(self, firmware_tick, world_step, background=None, after_tick=None,
                  twin_clock=None, realtime=False, budget_us=1000.0, capacity=120_000):
@@ -123,6 +165,7 @@ class Scheduler:
         self.sim_s = 0.0
         self.wall_s = 0.0
         self.split_ns = {"firmware": 0, "twins": 0, "world": 0, "background": 0}
+        self.rt_policy = None      # real time: the scheduling policy obtained (summary)
 
     def run(self, n_ticks, stop=None, progress=None, progress_every=5000):
         """Run up to n_ticks; `stop()` returning True ends early.  Returns ticks run."""
@@ -132,6 +175,8 @@ class Scheduler:
         split = self.split_ns
         gc_was = gc.isenabled()
         gc.disable()
+        if self.realtime:
+            self.rt_policy = enter_realtime_policy()
         wall0 = perf()
         start_ns = wall0
         period_ns = int(self.PERIOD_S * 1e9)
@@ -177,6 +222,8 @@ class Scheduler:
             if stop is not None and stop():
                 break
         self.wall_s += (perf() - wall0) / 1e9
+        if self.realtime:
+            leave_realtime_policy()
         if gc_was:
             gc.enable()
         return self.ticks
@@ -190,4 +237,6 @@ class Scheduler:
             "deadline": self.stats.summary(self.realtime),
             "time_split_s": {k: round(v / 1e9, 3) for k, v in self.split_ns.items()},
         }
+        if self.realtime:
+            out["rt_policy"] = self.rt_policy
         return out

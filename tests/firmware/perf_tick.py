@@ -18,6 +18,9 @@
 #   background  worst single background() call, gait.build() and stage_params() after a
 #               parameter push, allocation per tick and heap high-water.
 #   calib       misc_pystone: a fixed integer / attribute / call / array workload, for rescaling.
+#
+# A last argument "plain" runs with the viper kernels switched off (firmware/kernels.py): the
+# plain twins only, as on the WebAssembly port, so the kernels' gain is measured in one run.
 import sys
 import gc
 from array import array
@@ -29,7 +32,13 @@ try:
 except ImportError:  # pragma: no cover
     import ujson as json
 
-from firmware.compat import ticks_us, ticks_diff, IS_MICROPYTHON
+import firmware.compat
+
+if sys.argv[-1] == "plain":
+    firmware.compat.HAVE_VIPER = False   # before any module that picks a kernel is imported
+
+from firmware.compat import ticks_us, ticks_diff, IS_MICROPYTHON, HAVE_VIPER
+from firmware import kernels as K
 from firmware import params as P
 from firmware.control import gait
 from hil_bench.stand_ins.stub_hw import StubSession
@@ -58,8 +67,16 @@ def runtime_name():
 
 
 def summary(values):
-    """p50 / p90 / p99 / max / mean of a sequence of numbers (nearest-rank percentiles)."""
-    v = sorted(values)
+    """p50 / p90 / p99 / max / mean of a sequence of numbers (nearest-rank percentiles).  A list
+    is sorted in place, anything else copied once: in the 2 MiB heap of the background figures
+    sorted()'s growing copy may not fit."""
+    if isinstance(values, list):
+        v = values
+    else:
+        v = [0] * len(values)     # one exact-size allocation (a growing list needs twice that)
+        for i in range(len(values)):
+            v[i] = values[i]
+    v.sort()
     n = len(v)
     if n == 0:
         return {"n": 0}
@@ -293,6 +310,8 @@ def time_drivers(costs, repeats):
             loop.background()
             n += 1
         visited = s.visited & 0xFFF
+        calls = {"enc_frames": s.board.enc_spi.transfers / n, "imu_packets": s.hw.imu.packets / n,
+                 "sd_records": 1.0}
         if stub is None:
             stub = stub_l
         sm = _fw_summaries(raw, stub)
@@ -308,7 +327,51 @@ def time_drivers(costs, repeats):
         gc.collect()
     best = _fw_summaries(mins, stub)
     return {"ticks": n, "repeats": repeats, "per_repeat": per_repeat, "per_tick_min": best,
-            "visited": visited, "all_states_visited": visited == 0xFFF}
+            "visited": visited, "all_states_visited": visited == 0xFFF,
+            "kernels": kernel_share(calls)}
+
+
+def kernel_share(calls):
+    """Time per tick inside the viper kernels (per-call cost, call included, times the session's
+    calls per tick: every encoder frame gets one parity check, an upper bound), so the board
+    estimate can scale that share by the viper factor instead of the bytecode one."""
+    out = {"have_viper": HAVE_VIPER and K.parity_even is not None, "calls_per_tick": calls}
+    if not out["have_viper"]:
+        out["viper_us_per_tick"] = 0.0
+        return out
+    buf = bytearray(512)
+    rec = array("i", range(26))
+    per = {}
+    n = 2000
+    for name in ("parity_even", "pack_record", "atan2_mdeg"):
+        best = 1 << 30
+        for trial in range(5):
+            t0 = ticks_us()
+            i = 0
+            if name == "parity_even":
+                f = K.parity_even
+                while i < n:
+                    f(0x1234)
+                    i += 1
+            elif name == "pack_record":
+                f = K.pack_record
+                while i < n:
+                    f(buf, 16, rec)
+                    i += 1
+            else:
+                f = K.atan2_mdeg
+                while i < n:
+                    f(123456789, -98765432)
+                    i += 1
+            d = ticks_diff(ticks_us(), t0)
+            if d < best:
+                best = d
+        per[name] = best * 1000 // n
+    out["per_call_ns"] = per
+    out["viper_us_per_tick"] = (per["parity_even"] * calls["enc_frames"]
+                                + per["pack_record"] * calls["sd_records"]
+                                + per["atan2_mdeg"] * calls["imu_packets"]) / 1000
+    return out
 
 
 def _fw_summaries(raw, stub):
@@ -507,6 +570,10 @@ class _Proxy:
     @property
     def lock_state(self):
         return self._d.lock_state
+
+    @property
+    def mdeg(self):
+        return self._d.mdeg
 
 
 class _CueProxy:
@@ -754,8 +821,10 @@ def background_and_heap(repeats=3):
 
 
 def main(argv):
+    if argv[-1] == "plain":
+        argv = argv[:-1]
     mode = argv[1] if len(argv) > 1 else "ticks"
-    out = {"runtime": runtime_name(), "mode": mode}
+    out = {"runtime": runtime_name(), "mode": mode, "viper_kernels": K.parity_even is not None}
     if mode == "ticks":
         repeats = int(argv[2]) if len(argv) > 2 else 5
         out["calibration"] = calib()

@@ -314,7 +314,9 @@ def test_buffered_recorder_writes_what_python_can_writes_frame_by_frame(tmp_path
         timestamp=t, arbitration_id=i, is_extended_id=False, data=d, dlc=len(d),
         channel=b.net.name)))
     b.up()
-    b.step(5000, -5000, n=30)
+    for k in range(30):
+        b.step(5000, -5000, n=1)
+        rec.drain(3)                         # the bench drains a few frames per tick
     rec.close()
     ref.stop()
     batched = (tmp_path / "batched.asc").read_text().splitlines()
