@@ -210,6 +210,7 @@ def bench_cli(realtime_s):
         # "with other load present" (issue 7): one busy-loop process per CPU, at normal
         # priority, for the whole real-time run
         load = [subprocess.Popen([sys.executable, "-c", LOAD_LOOP]) for _ in range(LOAD_PROCS)]
+        steal0 = _steal_ms()
         try:
             r = subprocess.run(_pin() + cmd, cwd=ROOT, capture_output=True, text=True,
                                timeout=realtime_s * 5 + 600)
@@ -217,6 +218,7 @@ def bench_cli(realtime_s):
             for p in load:
                 p.kill()
                 p.wait()
+        steal1 = _steal_ms()
         rep = _report(d2)
         if rep is None:
             res["reason"] = "real-time bench run failed (rc %d): %s" % (r.returncode, _tail(r))
@@ -230,6 +232,9 @@ def bench_cli(realtime_s):
                                      "late_start_rate": round(dl.get("late_starts", 0) / ticks, 5),
                                      "duration_s": realtime_s, "sim_s": rep.get("sim_s"),
                                      "rt_policy": rep.get("rt_policy"),
+                                     "late_starts": dl.get("late_starts"),
+                                     "host_steal_ms": (None if steal0 is None or steal1 is None
+                                                       else steal1 - steal0),
                                      "load": "%d busy-loop processes (SCHED_OTHER) during the run"
                                              % LOAD_PROCS,
                                      "run_rc": r.returncode}
@@ -237,6 +242,18 @@ def bench_cli(realtime_s):
             res["reason"] = "report.json of the --realtime run has no deadline.jitter_us"
         res["realtime_deadline"] = dl
     return res
+
+
+def _steal_ms():
+    """CPU time the hypervisor gave to others while this VM wanted it (/proc/stat 'steal',
+    all CPUs), in ms; None where there is no such counter.  A real-time tick that starts late
+    with no cause inside the bench lines up with it."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) * 1000 // os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _report(d):

@@ -359,8 +359,30 @@ class CanMaster:
             self._got[leg] |= 1
             self.age_ms[leg] = 0
         elif fn == COB_TPDO2 and dlc >= 8:
-            self.pos_mdeg[leg] = self._units_to_mdeg(leg, d[0], d[1], d[2], d[3], self.pos_mdeg[leg])
-            self.vel[leg] = self._units_to_mdeg(leg, d[4], d[5], d[6], d[7], self.vel[leg])
+            # _units_to_mdeg() twice, written out: this runs for both drives every tick
+            num = self._p_num
+            den = self._p_den
+            lim = self._p_lim
+            half = den >> 1
+            i = 0
+            while i < 8:
+                b3 = d[i + 3]
+                # the top byte first: 0x40..0xBF would not fit a 31-bit small int once shifted
+                if 0x40 <= b3 < 0xC0:
+                    self.leg_flags[leg] |= F_RANGE      # keep the last value
+                else:
+                    v = (d[i] | (d[i + 1] << 8) | (d[i + 2] << 16)
+                         | ((b3 - 256 if b3 & 0x80 else b3) << 24))
+                    if v > lim or v < -lim:
+                        self.leg_flags[leg] |= F_RANGE
+                    else:
+                        v *= num
+                        v = (v + half) // den if v >= 0 else -((half - v) // den)
+                        if i == 0:
+                            self.pos_mdeg[leg] = v
+                        else:
+                            self.vel[leg] = v
+                i += 4
             self._got[leg] |= 2
         elif fn == COB_EMCY and dlc >= 3:
             self._emcy(leg, d[0] | (d[1] << 8), d[2])
@@ -381,18 +403,6 @@ class CanMaster:
                 i += 1
             self._sdo_leg = leg
             self._sdo_got = 1
-
-    def _units_to_mdeg(self, leg, b0, b1, b2, b3, keep):
-        """INTEGER32 little-endian -> mdeg (or mdeg/s) without leaving the 31-bit int range."""
-        if 0x40 <= b3 < 0xC0:
-            self.leg_flags[leg] |= F_RANGE
-            return keep
-        hi = b3 - 256 if b3 & 0x80 else b3
-        v = b0 | (b1 << 8) | (b2 << 16) | (hi << 24)
-        if v > self._p_lim or v < -self._p_lim:
-            self.leg_flags[leg] |= F_RANGE
-            return keep
-        return _div_round(v * self._p_num, self._p_den)
 
     def _emcy(self, leg, code, reg):
         """FS §9: code 0000 = error reset; class from the code's top nibble and the register."""

@@ -347,3 +347,45 @@ def test_command_steady_state_shortcut_agrees_with_the_sequencer():
             cw = m._controlword(0)
             if req and ps == C.PS_OPERATION_ENABLED:
                 assert cw == C.CW_ENABLE_OPERATION
+
+
+def _round_half_away(num, den):
+    # reference rounding, written independently of the driver: |num| / den rounded, sign kept
+    q = (abs(num) * 2 + den) // (2 * den)
+    return q if num >= 0 else -q
+
+
+def _le32_hex(v):
+    u = v & 0xFFFFFFFF
+    return "%02X %02X %02X %02X" % (u & 0xFF, (u >> 8) & 0xFF, (u >> 16) & 0xFF, u >> 24)
+
+
+def test_tpdo2_scaling_and_range_over_many_values():
+    # position/velocity units -> mdeg = units * 360000 / 409600 (FS §5 scaling, rounded), and
+    # any INTEGER32 beyond the driver's 31-bit-safe range flags F_RANGE and keeps the last
+    # value; decoding never allocates (the top byte is checked before it is shifted)
+    can, drives, m = running()
+    values = [0, 1, -1, 123456, -2000, 204800, -204800, 409599, 0x3FFFFF, -0x400000,
+              0x3FFFFFFF, -0x40000000, 0x40000000, -0x40000001, 0x7FFFFFFF, -0x80000000]
+    s = 12345
+    for i in range(300):
+        s = (s * 1103515245 + 12345) & 0x7FFFFFFF
+        values.append((s >> 3) - (1 << 27) >> (i % 12))
+    lim = m._p_lim
+    for v in values:
+        for leg_node in (5, 6):
+            leg = 0 if leg_node == 5 else 1
+            m.leg_flags[leg] &= ~C.F_RANGE
+            keep_p = m.pos_mdeg[leg]
+            hexs = _le32_hex(v) + " " + _le32_hex(-v if -0x80000000 <= -v <= 0x7FFFFFFF else 0)
+            can.inject(0x280 + leg_node, hexs)
+            heap_lock()
+            try:
+                m.receive()
+            finally:
+                heap_unlock()
+            if -lim <= v <= lim:
+                assert m.pos_mdeg[leg] == _round_half_away(v * 360000, 409600), v
+            else:
+                assert m.leg_flags[leg] & C.F_RANGE, v
+                assert m.pos_mdeg[leg] == keep_p, v
