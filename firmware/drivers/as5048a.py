@@ -211,15 +211,24 @@ class AS5048A:
         if not self._primed:
             self._xfer(CMD_READ_ANGLE)  # first answer after another command is stale (FS §4)
             self._primed = 1
-        if self.diag_period > 0:
-            self._diag_left -= 1
         diag_done = 0
-        if self.diag_period > 0 and self._diag_left < 0:
+        left = self._diag_left - 1
+        if self.diag_period > 0 and left < 0:
             self._diag_left = self.diag_period - 1
             w = self._diag_frames()  # the angle addressed last call
             diag_done = 1
         else:
-            w = self._xfer(CMD_READ_ANGLE)
+            if self.diag_period > 0:
+                self._diag_left = left
+            # _xfer(CMD_READ_ANGLE) written out: the tick's common path, 4 encoders per tick
+            tx = self._tx
+            rx = self._rx
+            tx[0] = CMD_READ_ANGLE >> 8
+            tx[1] = CMD_READ_ANGLE & 0xFF
+            self._cs(0)
+            self._wr(tx, rx)
+            self._cs(1)
+            w = (rx[0] << 8) | rx[1]
         tries = 0
         while True:
             if not parity_ok(w):
@@ -303,4 +312,23 @@ class AS5048A:
         return a
 
     def _update_mdeg(self):
-        self.mdeg = self.angle_mdeg()
+        # angle_mdeg() with fixed.counts_to_mdeg written out (once per new count, up to 4 per
+        # tick); test_as5048a checks both agree for every count, zero and sign
+        c = self.count
+        if c < 0:
+            self.mdeg = 0
+            return
+        d = c - self.zero
+        if d >= 8192:
+            d -= 16384
+        elif d < -8192:
+            d += 16384
+        p = d * 5625                  # (count - zero) * 360000 / 16384 = * 5625 / 256
+        if p >= 0:
+            a = (p >> 8) + ((p >> 7) & 1)
+        else:
+            p = -p
+            a = -((p >> 8) + ((p >> 7) & 1))
+        if self.sign < 0 and a != -180000:
+            a = -a
+        self.mdeg = a

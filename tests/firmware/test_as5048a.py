@@ -325,3 +325,21 @@ def test_mdeg_attribute_follows_reads_and_zero():
             enc.set_zero(z, sg)
         assert enc.mdeg == enc.angle_mdeg(), (i, enc.count)
 
+
+
+def test_mdeg_written_out_equals_counts_to_mdeg_everywhere():
+    # _update_mdeg() inlines fixed.counts_to_mdeg: compare on every count for two zeros and
+    # both signs, and on a sparse grid for other zeros (includes the +-180 deg wrap)
+    bus, cs, stub, enc = make()
+    for z, sg, stepc in ((0, 1, 1), (0x1234, -1, 1), (8192, 1, 5), (16383, -1, 5), (1, 1, 7)):
+        enc.zero = z
+        enc.sign = sg
+        c = 0
+        while c < 16384:
+            enc.count = c
+            enc._update_mdeg()
+            assert enc.mdeg == enc.angle_mdeg(), (z, sg, c)
+            c += stepc
+    enc.count = -1
+    enc._update_mdeg()
+    assert enc.mdeg == 0
