@@ -4,7 +4,9 @@ Uses only the app channel's read-only requests (docs/protocol.md): GET_INFO (tab
 SET_TELEMETRY (the device then streams TELEMETRY frames: the log schema version byte followed by
 one SD log record, firmware/drivers/sdlog.py RECORD_FIELDS) and GET_STATUS every --status-every
 seconds.  Nothing here can move the exoskeleton: the app channel carries no motion command
-(seed Section 4.2).  On exit the stream is switched off again.
+(seed Section 4.2).  On exit the stream is switched off again.  SET_TELEMETRY is a signed request
+(docs/security.md): without the device's key (--key, or the default key file) the monitor says
+so and shows the status lines only.
 """
 import struct
 import sys
@@ -17,6 +19,8 @@ from firmware.drivers import sdlog
 from host_tools.errors import UsageError, progress
 
 _LOCK_NAMES = ("unlocked", "locking", "locked", "unlocking", "LOCK_FAULT")  # stepper.UNLOCKED..
+# refusals of SET_TELEMETRY that a key would cure (no or wrong tag, device without a key)
+_NEEDS_KEY = (P.R_AUTH, P.R_NO_KEY)
 
 
 def _state_name(s):
@@ -65,7 +69,19 @@ def run_monitor(link, duration=None, period_ms=P.TELEMETRY_DEFAULT_PERIOD_MS,
     from host_tools import link as L
     out = sys.stdout if out is None else out
     L.get_info(link)
-    granted = L.set_telemetry(link, period_ms) if period_ms else 0
+    granted = 0
+    if period_ms:
+        try:
+            granted = L.set_telemetry(link, period_ms)
+        except L.DeviceRefused as e:
+            # SET_TELEMETRY is authenticated (docs/security.md); STATUS is open, so a host
+            # without the device's key still gets the status lines
+            if not any(pid == P.PID_FRAME and r in _NEEDS_KEY for pid, r in e.errors):
+                raise
+            progress("telemetry refused (%s): status lines only; give --key FILE for the "
+                     "telemetry stream" % L.reason_text(*e.errors[0]))
+            if not status_every:
+                raise
     progress("monitoring %s (telemetry every %s ms, status every %g s)%s"
              % (link.url, granted or "-", status_every,
                 "" if duration else "; Ctrl-C to stop"))
@@ -105,7 +121,11 @@ def cmd_monitor(args):
     from host_tools.link import Link
     if args.duration is not None and args.duration <= 0:
         raise UsageError("--duration must be positive")
-    with Link(args.port, timeout=args.timeout, retries=args.retries) as link:
+    signer = "default"              # the default key file, if there is one (as params push)
+    if args.key:
+        from host_tools import key_cmd
+        signer = key_cmd.signer_for(args.key)
+    with Link(args.port, timeout=args.timeout, retries=args.retries, signer=signer) as link:
         n_tel, n_stat = run_monitor(link, args.duration, args.period, args.status_every)
     progress("%d telemetry and %d status lines" % (n_tel, n_stat))
     return 0
@@ -128,4 +148,8 @@ def register(sub):
                    help="seconds to wait for each answer (default %(default)s)")
     p.add_argument("--retries", type=int, default=DEFAULT_RETRIES, metavar="N",
                    help="resends of an unanswered request (default %(default)s)")
+    p.add_argument("--key", metavar="FILE",
+                   help="device key: starting the telemetry stream is a signed request (default "
+                        "~/.config/phoenix/device.key or $PHOENIX_KEY, if present; without a "
+                        "key only the status lines are shown)")
     p.set_defaults(func=cmd_monitor)

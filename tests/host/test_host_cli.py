@@ -134,3 +134,33 @@ def test_monitor_on_a_silent_port_is_a_one_line_error(capsys):
     assert rc == 2 and "no answer to GET_INFO" in err
     assert [ln for ln in err.splitlines() if ln.startswith("phoenix: error")] == \
         err.strip().splitlines()[-1:]
+
+
+def test_monitor_on_a_keyed_device_without_the_key_shows_status_only(capsys, tmp_path,
+                                                                     monkeypatch):
+    # SET_TELEMETRY is signed (docs/security.md); a host without the key gets the open STATUS
+    # lines and one line saying why there is no telemetry, not an error
+    from test_host_params import KEY
+    monkeypatch.setenv("PHOENIX_KEY", str(tmp_path / "absent.key"))
+    with DeviceServer(key=KEY, telemetry_rec=telemetry_record(tick=1)) as dev:
+        rc = cli.main(["monitor", "--port", dev.url, "--duration", "0.7",
+                       "--status-every", "0.3"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert [ln for ln in out.splitlines() if ln.startswith("status: ")]
+    assert not [ln for ln in out.splitlines() if ln.startswith("tick ")]
+    assert "telemetry refused" in err and "--key FILE" in err
+
+
+def test_monitor_with_key_gets_the_telemetry_stream(capsys, tmp_path, monkeypatch):
+    from test_host_params import KEY, write_key
+    monkeypatch.setenv("PHOENIX_KEY", str(tmp_path / "absent.key"))
+    key = write_key(tmp_path, KEY, "bench.key")
+    with DeviceServer(key=KEY, telemetry_rec=telemetry_record(tick=7)) as dev:
+        rc = cli.main(["monitor", "--port", dev.url, "--duration", "0.7", "--period", "50",
+                       "--status-every", "0.3", "--key", key])
+        assert dev.link.telemetry_period_ms == 0       # switched off again on exit (signed)
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert len([ln for ln in out.splitlines() if ln.startswith("tick ")]) >= 3
+    assert "telemetry refused" not in err
