@@ -6,8 +6,10 @@ Runs tests/firmware/perf_tick.py under the MicroPython unix port (the reference 
 CPython (comparison), pinned to one core with `taskset -c 1` where available.  The default
 session is timed N times; reported are the percentiles of the per-tick minimum over the repeats
 (the session is deterministic) and the median over repeats of each percentile (with the min..max
-spread).  Then the bench CLI gives the real-time factor and the wall-clock jitter.  Writes bench/results.json and prints a table.  Method and interpretation:
-docs/performance.md.
+spread); once more with the viper kernels off (plain twins), for their share.  Then the bench CLI
+gives the real-time factor and the wall-clock jitter of a --realtime run under load (one busy
+loop per CPU), with the hypervisor's steal time during it.  Writes bench/results.json and prints
+a table.  Method and interpretation: docs/performance.md.
 """
 import argparse
 import json
