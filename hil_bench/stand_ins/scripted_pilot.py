@@ -69,3 +69,24 @@ class ScriptedPilot:
                 self.done = 1
             return ev
         return 0
+
+
+class ScriptedRun:
+    """What both scripted sessions (session.Session on the loopback hardware, stub_hw.StubSession
+    on the drivers) share: run the script to its end.  Subclasses have .pilot, .visited and
+    step()."""
+
+    def run(self, max_ticks, min_ticks=0):
+        """Run until the script is done (and at least min_ticks) or max_ticks; returns ticks."""
+        # No bound method is kept in a local: creating one allocates on MicroPython.
+        pilot = self.pilot
+        n = 0
+        while n < max_ticks:
+            self.step()
+            n += 1
+            if pilot.done and n >= min_ticks:
+                break
+        return n
+
+    def all_states_visited(self):
+        return self.visited & 0xFFF == 0xFFF

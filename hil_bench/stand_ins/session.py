@@ -4,10 +4,10 @@ from firmware import params as P
 from firmware.control import fsm as F
 from firmware.control.loop import Loop
 from hil_bench.stand_ins.loopback_hw import LoopbackHw
-from hil_bench.stand_ins.scripted_pilot import ScriptedPilot, DEFAULT_SESSION
+from hil_bench.stand_ins.scripted_pilot import ScriptedPilot, ScriptedRun, DEFAULT_SESSION
 
 
-class Session:
+class Session(ScriptedRun):
     def __init__(self, values=None, session=DEFAULT_SESSION):
         values = values if values is not None else P.defaults()
         seated = values[P.P_SEATED_ANGLE_DEG] * 1000 // P.TABLE[P.P_SEATED_ANGLE_DEG][3]
@@ -24,18 +24,3 @@ class Session:
         self.loop.tick()
         self.visited |= 1 << self.loop.fsm.state
         self.ticks += 1
-
-    def run(self, max_ticks, min_ticks=0):
-        """Run until the script is done (and at least min_ticks) or max_ticks; returns ticks."""
-        # No bound method is kept in a local: creating one allocates on MicroPython.
-        pilot = self.pilot
-        n = 0
-        while n < max_ticks:
-            self.step()
-            n += 1
-            if pilot.done and n >= min_ticks:
-                break
-        return n
-
-    def all_states_visited(self):
-        return self.visited & 0xFFF == 0xFFF

@@ -37,7 +37,7 @@ from firmware.drivers import sdlog as SD
 from firmware.drivers import ble as BLE
 from firmware.drivers import feedback as FB
 from firmware.hw import DriverHw
-from hil_bench.stand_ins.scripted_pilot import ScriptedPilot, DEFAULT_SESSION
+from hil_bench.stand_ins.scripted_pilot import ScriptedPilot, ScriptedRun, DEFAULT_SESSION
 from tests.firmware.fakebus import FakePin, FakeSPI
 from tests.firmware.stub_as5048a import StubAS5048A
 from tests.firmware.stub_mpu9250 import StubMPU9250, IMAGE_SIZE
@@ -362,7 +362,7 @@ def _no_delay(ms):
 
 
 # ------------------------------------------------------------------------------------ session
-class StubSession:
+class StubSession(ScriptedRun):
     """The scripted session (hil_bench/stand_ins/session.py) on the drivers + stubs stack.
 
     Bring-up first, as on a board: DriverHw.start() (encoder diagnostics, IMU init with the DMP
@@ -448,17 +448,3 @@ class StubSession:
         self.loop.tick()
         self.post_tick()
         self.loop.background()
-
-    def run(self, max_ticks, min_ticks=0):
-        """Run the script until done (and at least min_ticks) or max_ticks; returns ticks."""
-        pilot = self.pilot
-        n = 0
-        while n < max_ticks:
-            self.step()
-            n += 1
-            if pilot.done and n >= min_ticks:
-                break
-        return n
-
-    def all_states_visited(self):
-        return self.visited & 0xFFF == 0xFFF
