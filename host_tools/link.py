@@ -302,6 +302,17 @@ class Link:
 
 # --- device operations -------------------------------------------------------------------------
 
+
+def open_from_args(args):
+    """The Link of a device command: --port, --timeout, --retries and, where the command has it,
+    --key.  Signed requests use --key FILE, else the default key file if it exists
+    (docs/security.md); a key file that group/others can read is refused."""
+    signer = "default"
+    if getattr(args, "key", None):
+        from host_tools import key_cmd
+        signer = key_cmd.signer_for(args.key)
+    return Link(args.port, timeout=args.timeout, retries=args.retries, signer=signer)
+
 def get_info(link):
     """GET_INFO -> dict; refuses (UsageError) a device whose protocol or parameter table differs
     from the firmware package this host imports."""

@@ -118,14 +118,10 @@ def run_monitor(link, duration=None, period_ms=P.TELEMETRY_DEFAULT_PERIOD_MS,
 
 
 def cmd_monitor(args):
-    from host_tools.link import Link
+    from host_tools.link import open_from_args
     if args.duration is not None and args.duration <= 0:
         raise UsageError("--duration must be positive")
-    signer = "default"              # the default key file, if there is one (as params push)
-    if args.key:
-        from host_tools import key_cmd
-        signer = key_cmd.signer_for(args.key)
-    with Link(args.port, timeout=args.timeout, retries=args.retries, signer=signer) as link:
+    with open_from_args(args) as link:     # SET_TELEMETRY is signed (--key / default key)
         n_tel, n_stat = run_monitor(link, args.duration, args.period, args.status_every)
     progress("%d telemetry and %d status lines" % (n_tel, n_stat))
     return 0

@@ -58,14 +58,8 @@ def cmd_validate(args):
 # --- device commands ------------------------------------------------------------------------------
 
 def _open(args):
-    from host_tools.link import Link  # pyserial only when a device is involved
-    # SET_PARAMS is signed with --key FILE, else with the default key file if it exists
-    # (docs/security.md); the key file is refused if group/others can read it
-    signer = "default"
-    if getattr(args, "key", None):
-        from host_tools import key_cmd
-        signer = key_cmd.signer_for(args.key)
-    return Link(args.port, timeout=args.timeout, retries=args.retries, signer=signer)
+    from host_tools.link import open_from_args  # pyserial only when a device is involved
+    return open_from_args(args)                 # SET_PARAMS is signed (--key / default key)
 
 
 def _pull(link):
