@@ -85,23 +85,14 @@ class Pin:
         if v == self._v:
             return None
         old, self._v = self._v, v
-        if not self.listeners:
-            return None
-        # the `_peripheral` accounting, written out: ~13 chip-select edges per tick
-        clock = self.clock
-        if clock.depth:
-            for fn in self.listeners:
-                fn(self, old, v)
-            return None
-        clock.depth = 1
-        t0 = _perf_ns()
-        try:
-            for fn in self.listeners:
-                fn(self, old, v)
-        finally:
-            clock.ns += _perf_ns() - t0
-            clock.depth = 0
+        if self.listeners:
+            self._edge(old, v)
         return None
+
+    @_peripheral
+    def _edge(self, old, new):
+        for fn in self.listeners:
+            fn(self, old, new)
 
     def on(self):
         self.value(1)
