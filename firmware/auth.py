@@ -23,6 +23,7 @@ import hashlib
 import struct
 
 from firmware.compat import const
+from firmware import card as CARD
 from firmware.params import seq_newer
 
 KEY_LEN = const(32)            # bytes; HMAC-SHA256 keys shorter than the block are zero-padded
@@ -55,8 +56,8 @@ RESULT_NAMES = ("ok", "duplicate", "unsigned", "bad_tag", "replay", "locked", "n
 
 # Key record: magic, generation u32, format u8, key length u8, reserved u16, counter mark u32,
 # key, CRC-32 of everything before it.
-KEY_FIRST_BLOCK = const(8)     # bench card: after the parameter slots (0..3), before the log (64)
-KEY_BLOCKS = const(2)          # copy A, copy B (one block each)
+KEY_FIRST_BLOCK = CARD.KEY_FIRST_BLOCK   # after the parameter slots, before the log:
+KEY_BLOCKS = CARD.KEY_BLOCKS             # firmware/card.py, docs/card-layout.md
 _BLOCK = const(512)
 _MAGIC = b"PHKY"
 _FORMAT = const(1)

@@ -30,6 +30,7 @@ from firmware.drivers.feedback import Feedback
 from firmware.auth import Authenticator, KeyStore
 from firmware.drivers.battery import SmartBattery
 from firmware import params as P
+from firmware import card as CARD
 from firmware.compat import ticks_us
 from firmware.hw import DriverHw
 
@@ -37,9 +38,10 @@ ENC_CS = ("X1", "X2", "X3", "X4")    # hip L, hip R, knee L, knee R
 IMU_CS = "X5"
 KNEE_CS = ("Y3", "Y4")
 DRIVE_NODES = (1, 2)
-PARAM_FIRST_BLOCK = 0
-LOG_FIRST_BLOCK = 64
-SD_RING_BLOCKS = 96     # 48 KiB: two back-to-back card stalls of 250 ms (docs/drivers/sdlog.md)
+# card regions and the log's RAM ring: firmware/card.py (docs/card-layout.md)
+PARAM_FIRST_BLOCK = CARD.PARAM_FIRST_BLOCK
+LOG_FIRST_BLOCK = CARD.LOG_FIRST_BLOCK
+SD_RING_BLOCKS = CARD.LOG_RING_BLOCKS
 
 
 def _cs(name):
@@ -66,7 +68,7 @@ def build():
                   store=store, ticks_us=ticks_us, battery=battery, deadline_ticks_us=ticks_us)
     # App-channel writes are authenticated (docs/security.md): the key lives in its own A/B
     # record outside the parameter slots; it is provisioned over the wired USB/REPL UART only.
-    auth = Authenticator(KeyStore(sd))
+    auth = Authenticator(KeyStore(sd, CARD.KEY_FIRST_BLOCK))
     uart = machine.UART(6, 115200)
     link = BleLink(uart, hw, auth=auth)
     hw.link = link

@@ -20,6 +20,7 @@ host tool reaches the app side through a pty or TCP port (`links.py`).
 
 import os
 
+from firmware import card as CARD
 from firmware import params as P
 from firmware import protocol as PR
 from firmware.control import fsm as F
@@ -41,13 +42,13 @@ from hil_bench.plant import make_plant, from_height_mass
 from hil_bench.scheduler import Scheduler, TwinClock
 
 SD_BLOCKS = 1 << 17          # 64 MiB card image (sparse in the twin)
-PARAM_FIRST_BLOCK = 0        # parameter A/B slots at the start of the card
-LOG_FIRST_BLOCK = 64         # the log ring after them
+PARAM_FIRST_BLOCK = CARD.PARAM_FIRST_BLOCK   # the card layout: firmware/card.py,
+LOG_FIRST_BLOCK = CARD.LOG_FIRST_BLOCK       # docs/card-layout.md
 DRIVE_NODES = (1, 2)
 # 96 ring blocks = 576 records = 576 ms of log buffered in RAM (48 KiB): rides out two card
-# stalls of up to 250 ms back to back (docs/drivers/sdlog.md "Ring size"); the same size as
-# firmware/board.py uses on the pyboard (192 KiB RAM).
-SD_RING_BLOCKS = 96
+# stalls of up to 250 ms back to back (docs/drivers/sdlog.md "Sizing the ring"); the same
+# constant as firmware/board.py uses on the pyboard (192 KiB RAM).
+SD_RING_BLOCKS = CARD.LOG_RING_BLOCKS
 SD_STALL_PROB = 0.002        # per block write
 CAN_LOG_DRAIN_PER_TICK = 32  # CAN recorder: frames written per tick (~7 arrive per tick)
 
