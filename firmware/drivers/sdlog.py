@@ -145,7 +145,7 @@ else:
 # --- block layout ------------------------------------------------------------------------------
 BLOCK_SIZE = const(512)
 MAGIC = const(0x4C50)          # b"PL" little-endian
-HEADER_FORMAT = "<HBBIIBBH"    # magic, schema, record size, seq, lost, count, flags, reserved
+HEADER_FORMAT = "<HBBIIBBBB"   # magic, schema, record size, seq, lost, count, flags, kind, 0
 HEADER_SIZE = const(16)
 CRC_OFFSET = const(508)        # CRC-32 (IEEE, binascii.crc32) of bytes 0..507, little-endian
 RECORDS_PER_BLOCK = (CRC_OFFSET - HEADER_SIZE) // RECORD_SIZE  # 6
@@ -153,11 +153,20 @@ _OFF_SEQ = const(4)
 _OFF_LOST = const(8)
 _OFF_COUNT = const(12)
 _OFF_FLAGS = const(13)
+_OFF_KIND = const(14)
 
 # block flags
 BF_PARTIAL = const(1)          # sealed by flush()/close() before it was full
 BF_SESSION_START = const(2)    # first block written after boot (tick counter restarted)
 BF_AFTER_LOSS = const(4)       # records were dropped between the previous block and this one
+BF_END = const(8)              # the last block of a session closed by close(): the log ends here
+
+# block kinds (header byte 14; byte 15 stays 0)
+KIND_RECORDS = const(0)        # count records of RECORD_SIZE bytes from HEADER_SIZE
+KIND_PARAMS = const(1)         # a parameter-set dump (log_params), count 0:
+PARAMS_FORMAT = "<HIiH"        #   param_seq u16, table CRC-32 u32, tick i32, n u16,
+PARAMS_SIZE = const(12)        #   then n values as i32 (params.TABLE order)
+PARAMS_MAX = (CRC_OFFSET - HEADER_SIZE - PARAMS_SIZE) // 4  # 120 values
 
 # driver flags (.flags)
 F_WRITE_ERROR = const(1)       # a writeblocks raised OSError (block kept, retried)
@@ -183,7 +192,7 @@ def block_valid(buf, base=0):
     magic, schema, rsize = struct.unpack_from("<HBB", buf, base)
     if magic != MAGIC or schema != SCHEMA_VERSION or rsize != RECORD_SIZE:
         return False
-    if buf[base + _OFF_COUNT] > RECORDS_PER_BLOCK:
+    if buf[base + _OFF_COUNT] > RECORDS_PER_BLOCK or buf[base + _OFF_KIND] > KIND_PARAMS:
         return False
     return struct.unpack_from("<I", buf, base + CRC_OFFSET)[0] == block_crc(buf, base)
 
@@ -220,6 +229,11 @@ class SdLog:
         self.write_errors = 0
         self.blocks_written = 0
         self.busy_skips = 0
+        self._end_queued = 0    # close() has queued the session's end block
+        # parameter dump (background only): one block, written before the next ring block
+        self._pbuf = bytearray(BLOCK_SIZE)
+        self.params_pending = 0
+        self.params_written = 0
         if resume:
             self.resume()
 
@@ -263,7 +277,7 @@ class SdLog:
         ring = self.ring
         n = ring[base + _OFF_COUNT]
         struct.pack_into("<HBBI", ring, base, MAGIC, SCHEMA_VERSION, RECORD_SIZE, self.seq)
-        ring[base + 14] = 0
+        ring[base + _OFF_KIND] = KIND_RECORDS
         ring[base + 15] = 0
         for i in range(base + HEADER_SIZE + n * RECORD_SIZE, base + CRC_OFFSET):
             ring[i] = 0
@@ -276,14 +290,40 @@ class SdLog:
         except OSError:
             return 0
 
+    def log_params(self, param_seq, table_crc, values, tick):
+        """Background: queue a parameter-dump block (KIND_PARAMS) for the set that is running
+        from now on; background() writes it before the next ring block.  Returns 0 (nothing
+        queued) while the previous dump is still waiting or the log has stopped."""
+        if self.params_pending or self.stopped:
+            return 0
+        buf = self._pbuf
+        for i in range(BLOCK_SIZE):
+            buf[i] = 0
+        n = len(values)
+        if n > PARAMS_MAX:
+            n = PARAMS_MAX
+        struct.pack_into(PARAMS_FORMAT, buf, HEADER_SIZE, param_seq & 0xFFFF,
+                         table_crc & 0xFFFFFFFF, tick, n)
+        for i in range(n):
+            struct.pack_into("<i", buf, HEADER_SIZE + PARAMS_SIZE + 4 * i, values[i])
+        self.params_pending = 1
+        return 1
+
+    def _seal_params(self):
+        buf = self._pbuf
+        struct.pack_into("<HBBIIBBBB", buf, 0, MAGIC, SCHEMA_VERSION, RECORD_SIZE, self.seq,
+                         self.lost, 0, 0, KIND_PARAMS, 0)
+        struct.pack_into("<I", buf, CRC_OFFSET, block_crc(buf))
+
     def background(self):
-        """Write up to max_writes completed blocks.  Returns the number written."""
+        """Write up to max_writes blocks: a queued parameter dump first, then completed ring
+        blocks in order.  Returns the number written."""
         if self.stopped:
             return 0
         written = 0
         while written < self.max_writes:
-            b = self._wr
-            if self._state[b] != _ST_FULL:
+            b = -1 if self.params_pending else self._wr
+            if b >= 0 and self._state[b] != _ST_FULL:
                 break
             if self.next_block >= self.end_block:
                 self._stop_full()
@@ -291,18 +331,27 @@ class SdLog:
             if self._busy():
                 self.busy_skips += 1
                 break
-            if not self._sealed[b]:
-                self._seal(b)
-            base = b * BLOCK_SIZE
+            if b < 0:
+                self._seal_params()
+                data = self._pbuf
+            else:
+                if not self._sealed[b]:
+                    self._seal(b)
+                base = b * BLOCK_SIZE
+                data = self._mv[base:base + BLOCK_SIZE]
             try:
-                self.bdev.writeblocks(self.next_block, self._mv[base:base + BLOCK_SIZE])
+                self.bdev.writeblocks(self.next_block, data)
             except OSError:
                 self.write_errors += 1
                 self.flags |= F_WRITE_ERROR
                 break  # keep the block, retry on a later call
-            self._sealed[b] = 0
-            self._state[b] = _ST_FREE
-            self._wr = (b + 1) % self.ring_blocks
+            if b < 0:
+                self.params_pending = 0
+                self.params_written += 1
+            else:
+                self._sealed[b] = 0
+                self._state[b] = _ST_FREE
+                self._wr = (b + 1) % self.ring_blocks
             self.next_block += 1
             self.seq += 1
             self.blocks_written += 1
@@ -313,6 +362,7 @@ class SdLog:
         # The region is used up: flag, stop, and count what can no longer be stored.
         self.flags |= F_FULL
         self.stopped = 1
+        self.params_pending = 0
         for b in range(self.ring_blocks):
             if self._state[b] == _ST_FULL:
                 self.lost += self.ring[b * BLOCK_SIZE + _OFF_COUNT]
@@ -332,25 +382,29 @@ class SdLog:
         return self.background()
 
     def close(self, max_calls=64):
-        """Shutdown (tick stopped): seal the partial block, log any loss not yet in a header
-        (an empty block carrying the count), write everything pending.  Returns what is still
-        outstanding (0 = all on the card); call again while the card is busy."""
+        """Shutdown (tick stopped): seal the partial block, then queue the session's end block
+        (no records, flag BF_END, the final loss count in its header - so a reader can tell a
+        log that ended here from one cut short), write everything pending.  Returns what is
+        still outstanding (0 = all on the card); call again while the card is busy.  The end
+        block is queued once: close() ends the session (a reboot starts the next one)."""
         if self._nrec:
             self._close_block(BF_PARTIAL)
         calls = 0
         while not self.stopped:
-            if self.lost != self._lost_at_open and self._state[self._fill] == _ST_FREE:
+            if not self._end_queued and self._state[self._fill] == _ST_FREE:
                 struct.pack_into("<I", self.ring, self._fill * BLOCK_SIZE + _OFF_LOST, self.lost)
+                if self.lost != self._lost_at_open:
+                    self._bflags |= BF_AFTER_LOSS
                 self._lost_at_open = self.lost
-                self._bflags |= BF_AFTER_LOSS
-                self._close_block(BF_PARTIAL)
-            if not self.pending() or calls >= max_calls:
+                self._close_block(BF_PARTIAL | BF_END)
+                self._end_queued = 1
+            if not (self.pending() or self.params_pending) or calls >= max_calls:
                 break
             self.background()
             calls += 1
         if self.stopped:
             return 0
-        return self.pending() + (1 if self.lost != self._lost_at_open else 0)
+        return self.pending() + self.params_pending + (0 if self._end_queued else 1)
 
     # ------------------------------------------------------------------ tick
     def _close_block(self, extra):

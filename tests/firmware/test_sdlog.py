@@ -128,8 +128,10 @@ def test_every_record_reaches_the_card_in_order():
         assert good[k][0] == 4 + k and good[k][1] == k
         assert len(good[k][4]) <= S.RECORDS_PER_BLOCK
     assert good[0][3] & S.BF_SESSION_START
-    assert good[-1][3] & S.BF_PARTIAL          # 100 = 16*6 + 4: the last block was sealed short
-    assert len(good) == 17
+    assert good[-2][3] & S.BF_PARTIAL          # 100 = 16*6 + 4: the last block was sealed short
+    # close() ends the session with an empty block flagged BF_END (docs/card-layout.md)
+    assert good[-1][3] == S.BF_PARTIAL | S.BF_END and good[-1][4] == []
+    assert len(good) == 18 and not any(g[3] & S.BF_END for g in good[:-1])
     r = good[0][4][5]
     assert r[S.I_FAULTS] == (1 << 29) | 5 and r[S.I_TORQUE_CMD_L] == -152000
     # blocks 0..3 (before the region) untouched
@@ -181,7 +183,8 @@ def test_write_failures_are_counted_and_retried_without_loss():
     assert log.lost == 0
     good, bad = _blocks(dev)
     assert bad == [] and _ticks(good) == list(range(30))
-    assert [g[1] for g in good] == list(range(5))  # seq has no holes despite the retries
+    assert [g[1] for g in good] == list(range(6))  # seq has no holes despite the retries
+    assert good[-1][3] & S.BF_END
 
 
 def test_card_full_flags_stops_and_counts():
@@ -300,3 +303,32 @@ def test_append_is_allocation_free():
         heap_unlock()
     assert mem_alloc() - before == 0
     assert log.lost > 0
+
+
+def test_parameter_dump_block_goes_into_the_sequence_before_the_next_ring_block():
+    dev = RamBlockDev(64)
+    log = S.SdLog(dev)
+    for i in range(6):
+        log.append(_rec(i))                    # one full ring block waiting
+    values = [1000 * k - 7 for k in range(63)]
+    assert log.log_params(70001, 0xDEADBEEF, values, 1234) == 1
+    assert log.log_params(3, 0, values, 0) == 0  # one dump at a time
+    log.background()
+    for i in range(6, 9):
+        log.append(_rec(i))
+    assert log.close() == 0
+    assert log.params_written == 1 and log.params_pending == 0
+    # independent read of the card (struct + binascii): block 0 is the dump, seq 0
+    blk = dev.data[0:512]
+    magic, schema, rsize, seq, lost, count, flags, kind = struct.unpack_from("<HBBIIBBB", blk, 0)
+    assert (magic, schema, rsize, seq, count, kind) == (0x4C50, 1, 82, 0, 0, 1)
+    assert struct.unpack_from("<I", blk, 508)[0] == binascii.crc32(blk[0:508]) & 0xFFFFFFFF
+    pseq, crc, tick, n = struct.unpack_from("<HIiH", blk, 16)
+    assert (pseq, crc, tick, n) == (70001 & 0xFFFF, 0xDEADBEEF, 1234, 63)
+    assert [struct.unpack_from("<i", blk, 28 + 4 * k)[0] for k in range(63)] == values
+    good, bad = _blocks(dev)
+    assert bad == [] and [g[1] for g in good] == [0, 1, 2, 3]
+    assert _ticks(good) == list(range(9))
+    # resume() counts the dump as a log block
+    log2 = S.SdLog(dev)
+    assert log2.next_block == 4 and log2.seq == 4
