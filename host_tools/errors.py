@@ -13,12 +13,18 @@ EXIT_OK = 0
 EXIT_DIFFERENT = 1     # `params diff`: the sets differ (like diff(1))
 EXIT_USAGE = 2         # bad usage or input, device refused, link failed
 EXIT_INTERNAL = 3      # a bug in host_tools (one line, traceback with PHOENIX_DEBUG=1)
+EXIT_LOG_DAMAGED = 4   # `log ...`: the SD image is damaged (every defect listed on stderr)
 EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT), the shell convention
 
 
 class UsageError(Exception):
     """Bad usage or bad input (a file, a value, a port, a device answer).  The message is the
     whole one-line explanation shown to the user."""
+
+
+class LogDamaged(Exception):
+    """`log ...` without --lenient on a damaged SD image: nothing was written; the message is
+    the one-line verdict (the defects are already listed).  Exit EXIT_LOG_DAMAGED."""
 
 
 def one_line(text):
@@ -50,6 +56,9 @@ def run(func, prog="phoenix"):
     except UsageError as e:
         print("%s: error: %s" % (prog, one_line(e)), file=sys.stderr)
         return EXIT_USAGE
+    except LogDamaged as e:
+        print("%s: error: %s" % (prog, one_line(e)), file=sys.stderr)
+        return EXIT_LOG_DAMAGED
     except KeyboardInterrupt:
         print("%s: interrupted" % prog, file=sys.stderr)
         return EXIT_INTERRUPTED

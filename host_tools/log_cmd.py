@@ -1,8 +1,9 @@
-"""`phoenix log decode|summary|plot IMAGE`: SD-card log images.
+"""`phoenix log decode|summary|plot IMAGE`: SD-card images (whole card or log region).
 
-The image is decoded by host_tools/logfmt.py with the firmware's own record schema
-(firmware/drivers/sdlog.py RECORD_FIELDS); every intact block is decoded, and bad-CRC blocks,
-sequence gaps and a torn final block (power cut during a write) are reported.
+The image is decoded by host_tools/logfmt.py with the firmware's own format (firmware/card.py,
+firmware/drivers/sdlog.py); every defect is reported with its block and the records it costs.
+A damaged image exits EXIT_LOG_DAMAGED (4): without --lenient nothing is written, with it the
+intact records are used (each record once).
 
 decode   --csv: one row per record, columns = schema field names (firmware units, in the names:
          mdeg, mnm, us ...); --npz: one numpy array per field plus t_s and the defect lists.
@@ -15,7 +16,7 @@ plot     seed Figure 6.1 (commanded vs measured hip per leg, states shaded, faul
 """
 import sys
 
-from host_tools.errors import UsageError, progress
+from host_tools.errors import EXIT_LOG_DAMAGED, LogDamaged, UsageError, progress
 
 TICK_BUDGET_US = 1000   # one 1 kHz tick (docs/architecture.md)
 STEP_STARTS = ("first_step", "single_stance")
@@ -28,8 +29,10 @@ def _fsm():
 
 # --- loading ----------------------------------------------------------------------------------
 
-def read_image(path, first_block=0):
-    """-> (records structured numpy array, logfmt.LogReport).  No intact block -> UsageError."""
+def read_image(path, first_block=None, region="auto"):
+    """-> (records structured numpy array, logfmt.LogReport).  The image is a whole card or the
+    log region (region "auto" tells them apart, logfmt.looks_like_card; a given first_block
+    means the log region).  No intact block -> UsageError."""
     from host_tools import logfmt
     try:
         with open(path, "rb") as f:
@@ -40,10 +43,113 @@ def read_image(path, first_block=0):
         raise UsageError("%s: %d bytes, not a log image (512-byte blocks)" % (path, len(data)))
     if len(data) > 8 << 20:
         progress("decoding %s (%.1f MB) ..." % (path, len(data) / 1e6))
-    records, rep = logfmt.decode(data, first_block)
+    if first_block is not None:
+        region = "log"
+    records, rep = logfmt.decode_card(data, region or "auto", first_block)
     if not records:
         raise UsageError("%s: no intact log block found (%s)" % (path, rep.summary()))
     return logfmt.to_numpy(records), rep
+
+
+def report_lines(path, rep):
+    """What the decoder found, one line each: the card's regions, every defect (block, kind,
+    records affected), notes, the firmware's own loss count."""
+    from firmware import card as CARD
+    lines = []
+    if rep.region == "card":
+        lines.append("%s: whole card image; the log region starts at block %d "
+                     "(docs/card-layout.md)" % (path, CARD.LOG_FIRST_BLOCK))
+        lines.extend("%s: %s" % (path, c) for c in rep.card)
+    for d in rep.defects[:200]:
+        lines.append("%s: %s" % (path, d.line()))
+    if len(rep.defects) > 200:
+        lines.append("%s: ... %d defects in all" % (path, len(rep.defects)))
+    lines.extend("%s: note: %s" % (path, n) for n in rep.notes)
+    if rep.lost:
+        lines.append("%s: the firmware counted %d record(s) it could not log" % (path, rep.lost))
+    return lines
+
+
+def damage_verdict(path, rep):
+    n, exact = rep.records_lost_to_damage()
+    return ("%s: the log is damaged: %d defect(s), %s%d record(s) lost to the damage"
+            % (path, len(rep.defects), "" if exact else "at least ", n))
+
+
+def load(args):
+    """read_image, the report on stderr, and the verdict: a damaged image stops here (exit 4)
+    unless --lenient.  -> (arr, rep)"""
+    arr, rep = read_image(args.image, args.first_block, args.region)
+    for line in report_lines(args.image, rep):
+        progress(line)
+    if rep.damaged() and not args.lenient:
+        raise LogDamaged(damage_verdict(args.image, rep) + "; nothing written (--lenient "
+                         "decodes the intact records)")
+    return arr, rep
+
+
+def exit_status(path, rep):
+    """--lenient on a damaged image: the output is written, the status still says damaged."""
+    if rep.damaged():
+        progress(damage_verdict(path, rep) + "; the intact records were used (--lenient)")
+        return EXIT_LOG_DAMAGED
+    return 0
+
+
+def boot_mask(arr):
+    """Records logged before the drives were enabled.  Until then the loop keeps the buses
+    cycling but does not step the FSM (firmware/control/loop.py, "Boot"): state seated,
+    time_ms 0, both hip references 0.  The leading such records of each session (the tick
+    counter restarts at a boot) are these."""
+    import numpy as np
+    fsm = _fsm()
+    n = len(arr)
+    pre = ((np.asarray(arr["time_ms"]) == 0) & (np.asarray(arr["hip_ref_l_mdeg"]) == 0)
+           & (np.asarray(arr["hip_ref_r_mdeg"]) == 0) & (np.asarray(arr["state"]) == fsm.SEATED))
+    tick = np.asarray(arr["tick"], dtype=np.int64)
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(tick) <= 0) + 1, [n]))
+    mask = np.zeros(n, dtype=bool)
+    for a, b in zip(starts[:-1], starts[1:]):
+        not_pre = np.flatnonzero(~pre[a:b])
+        end = a + (int(not_pre[0]) if len(not_pre) else b - a)
+        mask[a:end] = True
+    return mask
+
+
+def param_stretches(arr, rep):
+    """[(start, end_exclusive, param_seq, ParamDump or None)]: the runs of the records'
+    param_seq field, each with the set's dump from the card (logfmt, KIND_PARAMS blocks)."""
+    return [(a, b, s, rep.params.get(s)) for a, b, s in segments(arr["param_seq"])]
+
+
+def _changes(old, new, limit=8):
+    from host_tools import paramfile as PF
+    diffs = ["%s %s -> %s" % (PF.name_of(pid), PF.value_text(pid, old[pid]),
+                              PF.value_text(pid, new[pid]))
+             for pid in range(min(len(old), len(new))) if old[pid] != new[pid]]
+    if len(diffs) > limit:
+        diffs = diffs[:limit] + ["+%d more" % (len(diffs) - limit)]
+    return diffs
+
+
+def param_lines(arr, rep, t):
+    out = []
+    prev = None
+    for a, b, seq, dump in param_stretches(arr, rep):
+        where = "t %.3f-%.3f s (ticks %d..%d, %d records)" % (
+            t[a], t[b - 1], int(arr["tick"][a]), int(arr["tick"][b - 1]), b - a)
+        if dump is None:
+            out.append("parameters %s: param_seq %d; no parameter dump on the card for this set"
+                       % (where, seq))
+        else:
+            line = "parameters %s: param_seq %d, table CRC 0x%08x (dump in block %d%s)" % (
+                where, seq, dump.crc, dump.block, "" if dump.crc_ok else ", CRC does not match")
+            if prev is not None:
+                ch = _changes(prev.values, dump.values)
+                line += "; changed: " + (", ".join(ch) if ch else "nothing")
+            out.append(line)
+        prev = dump if dump is not None else prev
+    return out
 
 
 def timebase(tick):
@@ -102,30 +208,35 @@ def fault_onsets(arr):
 
 
 def summarize(arr, rep):
-    """Everything `log summary` prints, as a dict (numbers in deg / s / us)."""
+    """Everything `log summary` prints, as a dict (numbers in deg / s / us).  The records before
+    the drives were enabled (boot_mask) are counted apart: they are not in the states, steps or
+    tracking figures (their references are 0 while the hips rest at the seated angle)."""
     import numpy as np
     fsm = _fsm()
     n = len(arr)
-    t = timebase(arr["tick"])
-    segs = segments(arr["state"])
+    t_all = timebase(arr["tick"])
+    boot = boot_mask(arr)
+    live = arr[~boot]
+    t = t_all[~boot]
+    segs = segments(live["state"])
     visited = {}
     for a, b, s in segs:
         name = fsm.STATE_NAMES[s] if 0 <= s < len(fsm.STATE_NAMES) else "state%d" % s
         v = visited.setdefault(name, {"entries": 0, "records": 0})
         v["entries"] += 1
         v["records"] += b - a
-    st = steps(arr)
+    st = steps(live) if len(live) else []
     is_active = np.array([bool(fsm.is_active(s)) for s in range(fsm.N_STATES)] +
                          [False] * (256 - fsm.N_STATES), dtype=bool)
-    active = is_active[np.asarray(arr["state"], dtype=np.int64) & 0xFF]
+    active = is_active[np.asarray(live["state"], dtype=np.int64) & 0xFF]
     track = {}
     for leg in ("l", "r"):
-        err = (np.asarray(arr["hip_%s_mdeg" % leg], dtype=np.float64)
-               - np.asarray(arr["hip_ref_%s_mdeg" % leg], dtype=np.float64)) / 1000.0
+        err = (np.asarray(live["hip_%s_mdeg" % leg], dtype=np.float64)
+               - np.asarray(live["hip_ref_%s_mdeg" % leg], dtype=np.float64)) / 1000.0
         track[leg] = {
-            "rms_all": float(np.sqrt(np.mean(err ** 2))),
+            "rms_all": float(np.sqrt(np.mean(err ** 2))) if len(err) else None,
             "rms_active": float(np.sqrt(np.mean(err[active] ** 2))) if active.any() else None,
-            "max_abs": float(np.max(np.abs(err))),
+            "max_abs": float(np.max(np.abs(err))) if len(err) else None,
         }
     faults = np.asarray(arr["faults"], dtype=np.int64)
     bits = {}
@@ -133,14 +244,17 @@ def summarize(arr, rep):
         hit = np.flatnonzero((faults >> bit) & 1)
         if len(hit):
             bits[bit] = {"records": int(len(hit)), "first_tick": int(arr["tick"][hit[0]]),
-                         "first_t": float(t[hit[0]])}
+                         "first_t": float(t_all[hit[0]])}
     tick_us = np.asarray(arr["tick_us"], dtype=np.float64)
     pct = {p: float(np.percentile(tick_us, p)) for p in (50, 90, 99, 99.9)}
+    lost_dmg, exact = rep.records_lost_to_damage()
     return {
         "records": n,
-        "duration_s": float(t[-1]) + 0.001,
+        "duration_s": float(t_all[-1]) + 0.001,
         "sessions": len(rep.sessions),
         "lost": rep.lost,
+        "boot": {"records": int(boot.sum()), "sessions": int(len(np.flatnonzero(
+            boot & ~np.concatenate(([False], boot[:-1])))))},
         "steps": len(st),
         "step_times_s": [float(t[e - 1] - t[a]) + 0.001 for a, _h, e, _l in st],
         "visited": visited,
@@ -150,27 +264,12 @@ def summarize(arr, rep):
         "fault_entries": visited.get("fault", {}).get("entries", 0),
         "tick_us": {"pct": pct, "max": float(tick_us.max()),
                     "over_budget": int(np.count_nonzero(tick_us > TICK_BUDGET_US))},
+        "params": param_lines(arr, rep, t_all),
         "defects": {"bad_blocks": list(rep.bad), "seq_gaps": list(rep.seq_gaps),
-                    "torn_final": rep.torn_final},
+                    "torn_final": rep.torn_final, "count": len(rep.defects),
+                    "records_lost": lost_dmg, "exact": exact,
+                    "lines": [d.line() for d in rep.defects]},
     }
-
-
-def _defect_lines(path, rep):
-    lines = []
-    if rep.bad:
-        lines.append("%s: %d block(s) with bad CRC/header skipped: %s"
-                     % (path, len(rep.bad), ", ".join(map(str, rep.bad[:20]))
-                        + (" ..." if len(rep.bad) > 20 else "")))
-    for b, exp, got in rep.seq_gaps[:20]:
-        lines.append("%s: sequence gap at block %d: expected seq %d, found %d" % (path, b, exp, got))
-    if len(rep.seq_gaps) > 20:
-        lines.append("%s: ... %d sequence gaps in all" % (path, len(rep.seq_gaps)))
-    if rep.torn_final is not None:
-        lines.append("%s: torn final block %d (write cut by a power loss) skipped"
-                     % (path, rep.torn_final))
-    if rep.lost:
-        lines.append("%s: the firmware counted %d record(s) it could not log" % (path, rep.lost))
-    return lines
 
 
 # --- decode -----------------------------------------------------------------------------------
@@ -179,9 +278,7 @@ def cmd_decode(args):
     if not args.csv and not args.npz:
         raise UsageError("log decode: give --csv OUT and/or --npz OUT")
     import numpy as np
-    arr, rep = read_image(args.image, args.first_block)
-    for line in _defect_lines(args.image, rep):
-        progress(line)
+    arr, rep = load(args)
     names = arr.dtype.names
     if args.csv:
         try:
@@ -199,19 +296,27 @@ def cmd_decode(args):
         progress("wrote %d records x %d columns to %s" % (len(arr), len(names), args.csv))
     if args.npz:
         gaps = np.array(rep.seq_gaps, dtype=np.int64).reshape(-1, 3)
+        dumps = sorted(rep.params.values(), key=lambda d: d.block)
+        extra = {
+            "t_s": timebase(arr["tick"]),
+            "boot": boot_mask(arr),
+            "bad_blocks": np.array(rep.bad, dtype=np.int64),
+            "seq_gaps": gaps,
+            "torn_final": np.int64(-1 if rep.torn_final is None else rep.torn_final),
+            "lost": np.int64(rep.lost),
+            "defects": np.array([d.line() for d in rep.defects], dtype=str),
+            "param_dump_seq": np.array([d.seq for d in dumps], dtype=np.int64),
+            "param_dump_values": np.array([d.values for d in dumps], dtype=np.int64).reshape(
+                len(dumps), -1),
+        }
         try:
-            np.savez_compressed(args.npz, t_s=timebase(arr["tick"]),
-                                bad_blocks=np.array(rep.bad, dtype=np.int64),
-                                seq_gaps=gaps,
-                                torn_final=np.int64(-1 if rep.torn_final is None
-                                                    else rep.torn_final),
-                                lost=np.int64(rep.lost),
-                                **{n: arr[n] for n in names})
+            np.savez_compressed(args.npz, **extra, **{n: arr[n] for n in names})
         except OSError as e:
             raise UsageError("cannot write %s: %s" % (args.npz, e.strerror or e))
-        progress("wrote %d records (%d arrays) to %s" % (len(arr), len(names) + 5, args.npz))
+        progress("wrote %d records (%d arrays) to %s" % (len(arr), len(names) + len(extra),
+                                                         args.npz))
     print(rep.summary())
-    return 0
+    return exit_status(args.image, rep)
 
 
 # --- summary ----------------------------------------------------------------------------------
@@ -219,6 +324,10 @@ def cmd_decode(args):
 def format_summary(path, s):
     out = ["%s: %d records, %.3f s, %d session(s), %d record(s) lost by the firmware"
            % (path, s["records"], s["duration_s"], s["sessions"], s["lost"])]
+    bt = s["boot"]
+    out.append("boot: %d record(s) (%.3f s) before the drives were enabled (state seated, "
+               "time 0, references 0; %d session(s)): not counted in the steps, states or "
+               "tracking below" % (bt["records"], bt["records"] / 1000.0, bt["sessions"]))
     if s["steps"]:
         times = s["step_times_s"]
         out.append("steps: %d (step time mean %.3f s, min %.3f, max %.3f)"
@@ -235,9 +344,9 @@ def format_summary(path, s):
         v = tr[leg][key]
         return "-" if v is None else "%.3f" % v
     out.append("hip tracking error RMS (measured - commanded): active states L %s R %s deg; "
-               "all states L %s R %s deg; max |error| L %.3f R %.3f deg"
+               "all states L %s R %s deg; max |error| L %s R %s deg"
                % (rms("l", "rms_active"), rms("r", "rms_active"), rms("l", "rms_all"),
-                  rms("r", "rms_all"), tr["l"]["max_abs"], tr["r"]["max_abs"]))
+                  rms("r", "rms_all"), rms("l", "max_abs"), rms("r", "max_abs")))
     if s["fault_bits"]:
         out.append("faults: %d onset(s), FAULT state entered %d time(s); bits: %s"
                    % (s["fault_onsets"], s["fault_entries"], ", ".join(
@@ -251,20 +360,24 @@ def format_summary(path, s):
                "over the %d us budget" % (tu["pct"][50], tu["pct"][90], tu["pct"][99],
                                           tu["pct"][99.9], tu["max"], tu["over_budget"],
                                           TICK_BUDGET_US))
+    out.extend(s["params"])
     d = s["defects"]
-    out.append("image defects: %d bad block(s), %d sequence gap(s), torn final block: %s"
+    out.append("image defects: %d bad block(s), %d sequence gap(s), torn final block: %s; "
+               "%d defect(s) in all, %s%d record(s) lost to damage"
                % (len(d["bad_blocks"]), len(d["seq_gaps"]),
-                  "none" if d["torn_final"] is None else d["torn_final"]))
+                  "none" if d["torn_final"] is None else d["torn_final"], d["count"],
+                  "" if d["exact"] else "at least ", d["records_lost"]))
+    out.extend("  " + line for line in d["lines"][:20])
+    if len(d["lines"]) > 20:
+        out.append("  ... %d defects in all" % len(d["lines"]))
     return out
 
 
 def cmd_summary(args):
-    arr, rep = read_image(args.image, args.first_block)
-    for line in _defect_lines(args.image, rep):
-        progress(line)
+    arr, rep = load(args)
     for line in format_summary(args.image, summarize(arr, rep)):
         print(line)
-    return 0
+    return exit_status(args.image, rep)
 
 
 # --- plot -------------------------------------------------------------------------------------
@@ -287,6 +400,21 @@ def _shade(ax, t, segs, colors, seen):
         ax.axvspan(t[a], t1, color=colors.get(s, "grey"), alpha=0.25, lw=0, label=label)
 
 
+def _mark_params(ax, t, switches, arr):
+    # a vertical line where the running parameter set changes (the records' param_seq)
+    for k, i in enumerate(switches):
+        ax.axvline(t[i], color="tab:brown", lw=1.2, ls=":",
+                   label="parameter set switch" if k == 0 else None)
+        ax.annotate("param_seq %d" % int(arr["param_seq"][i]), (t[i], 1.0),
+                    xycoords=("data", "axes fraction"), fontsize=7, rotation=90,
+                    ha="right", va="top", color="tab:brown")
+
+
+def param_switches(arr):
+    """Indices of the records where param_seq differs from the record before."""
+    return [a for a, _b, _s in segments(arr["param_seq"])[1:]]
+
+
 def _mark_faults(ax, t, onsets):
     for k, i in enumerate(onsets):
         ax.axvline(t[i], color="red", lw=1.2, ls="-", label="fault" if k == 0 else None)
@@ -306,6 +434,7 @@ def plot_tracking(arr, t, path):
         ax.plot(t, arr["hip_%s_mdeg" % leg] / 1000.0, lw=1.0, color="tab:purple",
                 label="measured")
         _mark_faults(ax, t, onsets)
+        _mark_params(ax, t, param_switches(arr), arr)
         ax.set_ylabel("%s hip angle [deg]\n(+ flexion)" % name)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time [s]")
@@ -375,6 +504,7 @@ def plot_fsm(arr, t, path):
     axes[0].set_yticklabels(fsm.STATE_NAMES, fontsize=8)
     axes[0].set_title("FSM timeline")
     _mark_faults(axes[0], t, onsets)
+    _mark_params(axes[0], t, param_switches(arr), arr)
     axes[0].grid(alpha=0.3)
     axes[1].step(t, arr["knee_lock_l"], where="post", label="left knee")
     axes[1].step(t, arr["knee_lock_r"], where="post", label="right knee", ls="--")
@@ -425,39 +555,50 @@ def plot_all(arr, out_dir, start=None, end=None, log=progress):
 
 
 def cmd_plot(args):
-    arr, rep = read_image(args.image, args.first_block)
-    for line in _defect_lines(args.image, rep):
-        progress(line)
+    arr, rep = load(args)
     written = plot_all(arr, args.out, args.start, args.end)
     for p in written:
         print(p)
-    return 0
+    return exit_status(args.image, rep)
 
 
 # --- argparse ---------------------------------------------------------------------------------
 
 def register(sub):
     p = sub.add_parser("log", help="decode, summarise and plot SD-card log images",
-                       description="SD-card log images written by firmware/drivers/sdlog.py "
-                                   "(e.g. `dd if=/dev/sdX of=card.img` of the log region).")
+                       description="SD-card images written by firmware/drivers/sdlog.py: the "
+                                   "whole card (`dd if=/dev/sdX of=card.img`, or the bench's "
+                                   "out/sd.img) or its log region (docs/card-layout.md).  Every "
+                                   "defect is listed with its block and the records it costs; a "
+                                   "damaged image exits 4 without output unless --lenient.")
     ls = p.add_subparsers(dest="log_command", required=True, metavar="ACTION")
 
     def image_args(q):
-        q.add_argument("image", metavar="IMAGE", help="raw image of the log region")
-        q.add_argument("--first-block", type=int, default=0, metavar="N",
-                       help="card block number of the image's first block (for the report)")
+        q.add_argument("image", metavar="IMAGE",
+                       help="raw image: the whole card (as the bench writes out/sd.img) or its "
+                            "log region")
+        q.add_argument("--region", choices=("auto", "card", "log"), default="auto",
+                       help="what IMAGE holds (default auto: a whole card if no log block "
+                            "precedes the log region's start, docs/card-layout.md)")
+        q.add_argument("--first-block", type=int, default=None, metavar="N",
+                       help="IMAGE is the log region and starts at card block N (for the "
+                            "report)")
+        q.add_argument("--lenient", action="store_true",
+                       help="decode what is intact even if the image is damaged (the exit "
+                            "status is still 4)")
 
     d = ls.add_parser("decode", help="records to CSV and/or NPZ",
-                      description="Decode every intact record; report bad-CRC blocks, sequence "
-                                  "gaps and a torn final block on stderr.")
+                      description="Decode every intact record, each once; report truncation, "
+                                  "torn, bad, zeroed, missing and duplicated blocks on stderr.")
     image_args(d)
     d.add_argument("--csv", metavar="OUT", help="CSV, one row per record")
     d.add_argument("--npz", metavar="OUT", help="numpy .npz, one array per field")
     d.set_defaults(func=cmd_decode)
 
     s = ls.add_parser("summary", help="steps, states, tracking error, faults, tick times",
-                      description="Print steps, states visited, hip tracking error (RMS), faults, "
-                                  "tick-time percentiles and image defects.")
+                      description="Print the boot records, steps, states visited, hip tracking "
+                                  "error (RMS), faults, tick-time percentiles, which parameter "
+                                  "set ran when, and the image's defects.")
     image_args(s)
     s.set_defaults(func=cmd_summary)
 
