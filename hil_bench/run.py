@@ -56,7 +56,10 @@ class Metrics:
         fsm = b.loop.fsm
         out = b.loop.out
         st = fsm.state
-        t = b.t
+        # The time of the control cycle that just ran, as in the SD log: tick / 1000 (the
+        # decoder's t_s).  b.t is already 1 ms further (the world step runs before the tick);
+        # scenario at_s is b.t between ticks = the first tick that sees an injected fault.
+        t = (b.loop.ticks - 1) / 1000.0
         w = b.loop.sup.faults_word()
         if w != self._faults_word:
             self.fault_events.append((t, b.scheduler.ticks, w))

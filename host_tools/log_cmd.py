@@ -306,8 +306,8 @@ def cmd_decode(args):
             "lost": np.int64(rep.lost),
             "defects": np.array([d.line() for d in rep.defects], dtype=str),
             "param_dump_seq": np.array([d.seq for d in dumps], dtype=np.int64),
-            "param_dump_values": np.array([d.values for d in dumps], dtype=np.int64).reshape(
-                len(dumps), -1),
+            "param_dump_values": (np.array([d.values for d in dumps], dtype=np.int64)
+                                  if dumps else np.zeros((0, 0), dtype=np.int64)),
         }
         try:
             np.savez_compressed(args.npz, **extra, **{n: arr[n] for n in names})

@@ -158,10 +158,13 @@ def test_damaged_image_reports_each_defect_and_decodes_the_rest(walk_image, tmp_
     p.write_bytes(bytes(bad))
     out_csv = tmp_path / "bad.csv"
     rc, out, err = run(["log", "decode", p, "--csv", out_csv], capsys)
-    assert rc == 0, err
-    assert "1 block(s) with bad CRC/header skipped: 100" in err
-    assert "sequence gap at block 200: expected seq 200, found 201" in err
-    assert "torn final block %d" % last in err
+    assert rc == 4 and "the log is damaged: 3 defect(s)" in err and not out_csv.exists()
+    rc, out, err = run(["log", "decode", p, "--csv", out_csv, "--lenient"], capsys)
+    assert rc == 4, err
+    assert "block 100: bad_block: header or CRC-32 check fails (6 record(s) lost)" in err
+    assert ("block 200: missing: 1 block(s) with seq between 200 and 200 absent from the "
+            "image before this one (6 record(s) lost)") in err
+    assert "block %d: torn_final:" % last in err
     with open(out_csv) as f:
         got = [[int(v) for v in row] for row in list(csv.reader(f))[1:]]
     # everything intact is decoded: all records except those of blocks 100, 200 and the torn one
@@ -170,8 +173,8 @@ def test_damaged_image_reports_each_defect_and_decodes_the_rest(walk_image, tmp_
     want = [r for i, r in enumerate(recs)
             if not any(a <= i < b for a, b in lost_ranges) and i < len(recs) - n_last]
     assert got == want
-    rc, out, _err = run(["log", "summary", p], capsys)
-    assert rc == 0 and "1 bad block(s), 1 sequence gap(s), torn final block: %d" % last in out
+    rc, out, _err = run(["log", "summary", p, "--lenient"], capsys)
+    assert rc == 4 and "1 bad block(s), 1 sequence gap(s), torn final block: %d" % last in out
 
 
 def test_plot_writes_the_figures(walk_image, tmp_path, capsys):
