@@ -254,7 +254,6 @@ class DriverHw:
         self.deadline_tick_us = 0
         self._t_start = 0
         self.tick_us = 0
-        self.param_seq = 0
         self.param_saved_seq = 0       # param_seq of the last set the store confirmed written
         self.uptime_ms = 0
         self.sensor_flags = 0
@@ -443,7 +442,7 @@ class DriverHw:
         r[_SD_I_EVENT] = self._last_event
         self._last_event = 0
         r[_SD_I_FAULTS] = loop.sup.faults_word()   # docs/safety.md "Log word"
-        r[_SD_I_PARAM_SEQ] = self.param_seq
+        r[_SD_I_PARAM_SEQ] = loop.running_seq
         self._sd_append(r)
         self.uptime_ms += 1
         if self._ticks_us is not None:
@@ -507,8 +506,13 @@ class DriverHw:
         return problems
 
     # ------------------------------------------------------------------ BLE app handler
+    @property
+    def param_seq(self):
+        """Sequence number of the newest accepted set (the loop owns it)."""
+        return self.loop.staged_seq
+
     def on_get_params(self):
-        return (self.param_seq, self.loop.values)
+        return (self.loop.staged_seq, self.loop.values)
 
     def on_set_params(self, pairs):
         from firmware.drivers.ble import merge_pairs
@@ -517,26 +521,33 @@ class DriverHw:
         bad = self.loop.stage_params(candidate)
         if bad:
             return bad
-        self.param_seq = (self.param_seq + 1) & 0xFFFF
         if self.store is not None:
             try:
                 self.store.save(candidate)   # raises unless the read-back matches
-                self.param_saved_seq = self.param_seq
+                self.param_saved_seq = self.loop.staged_seq
             except (OSError, ValueError):
-                pass                         # applied but not persisted: status tells the host
+                pass                         # accepted but not persisted: status tells the host
         if self.cue is not None:
             self.cue.cue(FB.CUE_PARAMS_APPLIED)
         return []
 
     def on_get_status(self):
+        """The STATUS reply, by name (protocol.STATUS_FIELDS; protocol.pack_status checks that
+        the names are exactly those)."""
         loop = self.loop
         fsm = loop.fsm
         link = self.link
         bat = self.battery
         pct = bat.soc_pct if bat is not None else 100
-        return (fsm.state, fsm.swing, self.knees[0].lock_state, self.knees[1].lock_state,
-                loop.sup.faults_word(), self.param_seq, pct if 0 <= pct <= 100 else 255,
-                link.pilot_ok if link else 0, link.held if link else 0,
-                min(link.pilot_age_ms, 65535) if link else 65535,
-                self.sd.lost, self.sd.flags & 0xFF, self.uptime_ms // 1000,
-                self.param_saved_seq)
+        return {
+            "state": fsm.state, "swing": fsm.swing,
+            "knee_l": self.knees[0].lock_state, "knee_r": self.knees[1].lock_state,
+            "faults": loop.sup.faults_word(), "param_seq": loop.staged_seq,
+            "battery_pct": pct if 0 <= pct <= 100 else 255,
+            "pilot_ok": link.pilot_ok if link else 0, "held": link.held if link else 0,
+            "pilot_age_ms": min(link.pilot_age_ms, 65535) if link else 65535,
+            "log_lost": self.sd.lost, "log_flags": self.sd.flags & 0xFF,
+            "uptime_s": self.uptime_ms // 1000, "param_saved_seq": self.param_saved_seq,
+            "running_seq": loop.running_seq, "running_crc": loop.running_crc,
+            "commit_states": loop.commit_states,
+        }

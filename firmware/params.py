@@ -425,6 +425,16 @@ def _table_id():
 TABLE_ID = _table_id()
 
 
+def table_crc(values):
+    """CRC-32 (binascii/zlib) of a set's values as int32le in pid order: the fingerprint of a set
+    in the SET_PARAMS ACK and STATUS (docs/protocol.md s.4.6, s.4.7) and in the SD log's
+    parameter records; lets the app check a whole table it set in several chunks."""
+    buf = bytearray(4 * len(values))
+    for i in range(len(values)):
+        struct.pack_into("<i", buf, 4 * i, values[i])
+    return _crc32(buf) & 0xFFFFFFFF
+
+
 def serialize(values):
     """Serialized bytes of a value array (SERIALIZED_LEN long).  Does not validate: values must
     fit int32."""

@@ -21,7 +21,7 @@ import struct
 from firmware.compat import const
 from firmware.fixed import crc16_ccitt
 from firmware.params import (R_OK, R_UNKNOWN, R_BELOW_MIN, R_ABOVE_MAX, R_INCONSISTENT,
-                             R_BAD_LENGTH, R_BAD_CRC, R_BAD_VERSION)
+                             R_BAD_LENGTH, R_BAD_CRC, R_BAD_VERSION, table_crc)
 
 # --- frame layout --------------------------------------------------------------------------------
 VERSION = const(1)          # high nibble of the VF byte
@@ -154,6 +154,9 @@ STATUS_FIELDS = (
     ("pilot_ok", "B"), ("held", "B"), ("pilot_age_ms", "H"),
     ("log_lost", "i"), ("log_flags", "B"), ("uptime_s", "i"),
     ("param_saved_seq", "H"),   # param_seq of the newest set the parameter store holds
+    ("running_seq", "H"),       # param_seq of the set that runs now (= param_seq once committed)
+    ("running_crc", "I"),       # table_crc of the running set
+    ("commit_states", "H"),     # bit s: static state s is where the staged set will take effect
 )
 STATUS_FMT = "<" + "".join([f[1] for f in STATUS_FIELDS])
 STATUS_LEN = struct.calcsize(STATUS_FMT)
@@ -410,17 +413,12 @@ def parse_params(body):
     return first, pseq, [struct.unpack_from("<i", body, 4 + 4 * i)[0] for i in range(n)]
 
 
-def table_crc(values):
-    """CRC-32 (binascii/zlib) of the active values as int32le in pid order: lets the app check a
-    whole table it set in several chunks against the device's."""
-    buf = bytearray(4 * len(values))
-    for i in range(len(values)):
-        struct.pack_into("<i", buf, 4 * i, values[i])
-    try:
-        from binascii import crc32
-    except ImportError:
-        from firmware.fixed import crc32
-    return crc32(buf) & 0xFFFFFFFF
+def pack_status(status):
+    """STATUS body from a dict name -> value holding exactly the STATUS_FIELDS names (the
+    handler's on_get_status()); a missing or unknown name is a handler bug: KeyError."""
+    if len(status) != len(STATUS_FIELDS):
+        raise KeyError("status fields")
+    return pack_fields(STATUS_FIELDS, [status[f[0]] for f in STATUS_FIELDS])
 
 
 def parse_status(body):

@@ -267,15 +267,18 @@ class FuzzHw(_WalkHw):
         bad = self.loop.stage_params(cand)
         if bad:
             return bad
-        self.param_seq = (self.param_seq + 1) & 0xFFFF
+        self.param_seq = self.loop.staged_seq
         self.applied.append(list(cand))
         return []
 
     def on_get_status(self):
         f = self.loop.fsm
-        return (f.state, f.swing, 2, 2, 0, self.param_seq, 100, self.link.pilot_ok,
-                self.link.held, min(self.link.pilot_age_ms, 65535), 0, 0, self.loop.ticks // 1000,
-                self.param_seq)
+        return {"state": f.state, "swing": f.swing, "knee_l": 2, "knee_r": 2, "faults": 0,
+                "param_seq": self.param_seq, "battery_pct": 100, "pilot_ok": self.link.pilot_ok,
+                "held": self.link.held, "pilot_age_ms": min(self.link.pilot_age_ms, 65535),
+                "log_lost": 0, "log_flags": 0, "uptime_s": self.loop.ticks // 1000,
+                "param_saved_seq": self.param_seq, "running_seq": self.loop.running_seq,
+                "running_crc": self.loop.running_crc, "commit_states": self.loop.commit_states}
 
 
 class RefHw(_WalkHw):

@@ -3,8 +3,9 @@
 # schedule, lock-latency policy and the seed's contradictions: docs/fsm.md.
 #
 # step() runs in the 1 kHz tick: ints and preallocated buffers only, nothing is allocated.
-# set_plan(), reset_fault() and fault_landing() are background calls; they only store small
-# ints / references that the next step() acts on.
+# reset_fault(), fault_landing() and commit_states() are background calls; they only store
+# small ints that the next step() acts on.  commit_ok() is the tick's question "may a staged
+# parameter set take over now?"; the loop does the switch (control/loop.py _commit).
 from firmware.compat import const
 
 # --- states (exported: no leading underscore, other modules import them) -----------------------
@@ -75,6 +76,9 @@ _MUST_LOCK = b"\x03\x03\x03\x03\x03\x03\x00\x02\x03\x02\x02\x03\x03"
 # because the state puts weight on them from its first tick.  Double stance needs both: its
 # entry is heel strike on the swing leg ("both knees are locked", Section 4.6 Phase 1).
 _GUARD = b"\x00\x00\x00\x00\x03\x03\x00\x02\x03\x02\x03\x03\x00"
+# 1 = chair state (seated, bent forward): the pilot's weight is on the chair, so a moved set
+# point may be blended there (commit_ok).
+_CHAIR = b"\x01\x00\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00"
 # Forward / backward button targets from each static state (Figure 4.7/4.8); 255 = none.
 _FWD = b"\x01\xff\x04\xff\xff\x07\xff\xff\x09\xff\xff\xff\xff"
 _BACK = b"\xff\xff\x03\xff\xff\x06\xff\xff\x0b\xff\xff\xff\xff"
@@ -101,9 +105,7 @@ def is_static(s):
 
 class GaitFSM:
     def __init__(self, plan, knee_lock_timeout_ms=KNEE_LOCK_TIMEOUT_MS):
-        self.plan = plan
-        self.plan_pending = 0
-        self._next_plan = None
+        self.plan = plan              # the running set's plan; replaced only by the loop's commit
         self.knee_lock_timeout_ms = knee_lock_timeout_ms
         self.state = SEATED           # power-up: the pilot dons the device seated (Section 4.4)
         self.prev_state = SEATED
@@ -129,15 +131,38 @@ class GaitFSM:
         self.knee_cmd[1] = 1
 
     # ---- background API ------------------------------------------------------------------
-    def set_plan(self, plan):
-        """Swap to a new gait plan at a safe point: now if static, else on the next static entry."""
-        if _STATIC[self.state]:
-            self.plan = plan
-            self._next_plan = None
-            self.plan_pending = 0
-        else:
-            self._next_plan = plan
-            self.plan_pending = 1
+    def commit_ok(self, new):
+        """1 if a staged parameter set (plan `new`) may replace the running one in this tick.
+
+        The rule (docs/fsm.md "When a new parameter set takes effect"): never during a
+        trajectory, a knee wait or FAULT - the running set built that motion and its checks; in
+        the chair states (seated, bent forward) always, a moved set point is blended by the
+        loop; in standing and static split stance only if the new set holds that state's set
+        points exactly, because there the pilot stands on both feet in the posture the old set
+        put him in and a moved hip reference would push against the closed chain.  Tick-safe."""
+        s = self.state
+        if not _STATIC[s]:
+            return 0
+        if _CHAIR[s]:
+            return 1
+        k = s * 2
+        sp = self.plan.setpoint
+        nsp = new.setpoint
+        if sp[k] != nsp[k] or sp[k + 1] != nsp[k + 1]:
+            return 0
+        return 1
+
+    def commit_states(self, new):
+        """Background: bit s set for every static state s that is a commit point for `new`."""
+        m = 0
+        sp = self.plan.setpoint
+        for s in range(N_STATES):
+            if not _STATIC[s]:
+                continue
+            k = s * 2
+            if _CHAIR[s] or (sp[k] == new.setpoint[k] and sp[k + 1] == new.setpoint[k + 1]):
+                m |= 1 << s
+        return m
 
     def set_knee_feedback(self, mask):
         """Clutch feedback: bit LEFT / RIGHT set when that knee reports locked."""
@@ -207,10 +232,6 @@ class GaitFSM:
             self.steps += 1
         if s == STATIC_SPLIT_STANCE or s == FAULT:
             self.stop_request = 0
-        if self.plan_pending and _STATIC[s]:
-            self.plan = self._next_plan
-            self._next_plan = None
-            self.plan_pending = 0
 
     def _guard_ok(self, s, swing):
         # The knees state s loads from its first tick are confirmed locked.

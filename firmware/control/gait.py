@@ -65,6 +65,21 @@ class GaitPlan:
         self.knee_lock_ms = array("i", [-1] * n2)
         self.knee_default = bytearray(n2)            # knee command before any event: 1 = lock
         self.nodes = array("i", [0] * N_NODE_WORDS)
+        # The planned hip extremes of the walking states (first step, single and double stance),
+        # mdeg: what the supervisor's walking envelope guards (it reads them from the plan it
+        # guards, never from parameters that may not be running yet).
+        self.walk_lo_mdeg = 0
+        self.walk_hi_mdeg = 0
+        # Everything else derived from the same parameter set, filled by the loop
+        # (control/loop.py derive_plan): the per-(state, role) gains in the controller's units,
+        # the knee-lock verification time, and the set itself with its sequence number and
+        # table CRC.  One object = one parameter set: switching the plan switches all of it.
+        self.kp = array("i", [0] * n2)
+        self.kd = array("i", [0] * n2)
+        self.lock_timeout_ms = 500
+        self.values = None
+        self.seq = 0
+        self.crc = 0
         self.valid = 0
         for i in range(n2):
             self.knee_default[i] = 1
@@ -453,5 +468,11 @@ def build(values, plan):
     nd[NODE_HS_HEEL_UM] = r(1e6 * heel_height(p1, p4, kin["torso_deg"], kin["foot"],
                                               kin["shank"], kin["thigh"]))
     nd[NODE_TORSO_MDEG] = r(_mdeg(kin["torso_deg"]))
+    # Walking extremes over the nodes of the walking states (first step from the standing angle,
+    # single and double stance): the deepest extension is point 1 or 2, the highest flexion the
+    # first step's exaggerated swing or point 3.  Between nodes the splines stay within a few
+    # degrees of them; the supervisor's margin (ENVELOPE_MARGIN_MDEG) covers that.
+    plan.walk_lo_mdeg = r(min(A1, A2, A4, A5, S))
+    plan.walk_hi_mdeg = r(max(A3, _mdeg(p3 + extra), A2, A5, S))
     plan.valid = 1
     return 0

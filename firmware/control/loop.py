@@ -20,6 +20,7 @@ from firmware.control import gait
 from firmware.control import spline
 from firmware.control.controller import Controller
 from firmware.control.supervisor import Supervisor
+from firmware.drivers.feedback import CUE_REJECTED
 
 # Measurement vector filled by hw.read() (units: docs/architecture.md).
 M_HIP_L = const(0)
@@ -66,24 +67,72 @@ LF_OVERRUN = const(0x1000)  # = supervisor.T_OVERRUN
 _OVERRUN_US = const(1000)
 
 
+# Set-point blend after a parameter set took over in a chair state (docs/fsm.md "When a new
+# parameter set takes effect"): smoothstep h(u) = 3u^2 - 2u^3 in Q14, so every product stays
+# below 2**30 (u <= 2**14, u*u <= 2**28, |delta| <= 45000 mdeg times h <= 2**14 < 2**30).
+_Q14 = const(14)
+_ONE_Q14 = const(16384)
+
+
+def derive_plan(values, seq, plan):
+    """Background: fill `plan` with everything derived from one parameter set: the gait (nodes,
+    spline banks, set points, knee schedule: gait.build), the controller gains per (state, role),
+    the knee-lock verification time, and the set itself with its sequence number and table CRC.
+    Raises ValueError (the set cannot run) before touching the gains or the set fields."""
+    gait.build(values, plan)
+    gain_tables(values, plan.kp, plan.kd)
+    plan.lock_timeout_ms = values[P.P_KNEE_LOCK_TIMEOUT_MS]
+    plan.values = array("i", values)
+    plan.seq = seq & 0xFFFF
+    plan.crc = P.table_crc(values)
+
+
+def gain_tables(values, kp, kd):
+    """Gain tables per (state, role) in the controller's units: kp[s*2 + role], kd[...]."""
+    names = F.STATE_NAMES
+    for s in range(12):
+        for r, role in ((0, "swing"), (1, "stance")):
+            pid = P.by_name("kp_%s_%s_nm_per_deg" % (names[s], role))
+            kp[s * 2 + r] = values[pid] if pid >= 0 else 0
+            pid = P.by_name("kd_%s_%s_nms_per_deg" % (names[s], role))
+            kd[s * 2 + r] = values[pid] if pid >= 0 else 0
+    # FAULT: hold where we are with the standing P gains, no derivative kick.
+    kp[F.FAULT * 2] = kp[F.STANDING * 2]
+    kp[F.FAULT * 2 + 1] = kp[F.STANDING * 2 + 1]
+    kd[F.FAULT * 2] = 0
+    kd[F.FAULT * 2 + 1] = 0
+
+
 class Loop:
     def __init__(self, hw, values=None):
         self.hw = hw
-        self.values = values if values is not None else P.defaults()
+        values = values if values is not None else P.defaults()
         self.plans = (gait.GaitPlan(), gait.GaitPlan())
-        gait.build(self.values, self.plans[0])
+        derive_plan(values, 0, self.plans[0])
+        # The newest accepted set (running, or staged to run at the next commit point): what
+        # GET_PARAMS reports and what a partial SET_PARAMS is merged into.
+        self.values = self.plans[0].values
+        self.staged_seq = 0
+        # The running set: everything the tick uses comes from self.fsm.plan, which is
+        # self.plans[self.active_plan].  running_* mirror it for the log and STATUS.
         self.active_plan = 0
-        self._pending_plan = -1
+        self.running_seq = 0
+        self.running_crc = self.plans[0].crc
+        self.running_values = self.plans[0].values
+        self._pending_plan = -1      # index of a staged plan the tick may commit, or -1
+        self.commit_states = 0       # bit s: static state s is a commit point for the staged set
+        self.commits = 0
         self.fsm = F.GaitFSM(self.plans[0])
         self.ctl = Controller()
-        self.sup = Supervisor(self.values)
+        self.sup = Supervisor()
         self.meas = array("i", [0] * N_MEAS)
         self.out = array("i", [0] * N_OUT)
         self.ref = array("i", [0, 0])
-        # Gain tables per (state, role) in the controller's units, rebuilt with each plan.
-        self.kp = array("i", [0] * (F.N_STATES * 2))
-        self.kd = array("i", [0] * (F.N_STATES * 2))
-        self._gain_tables(self.values)
+        self._blend_from = array("i", [0, 0])
+        self._blend_t = 0
+        self._blend_ms = 0
+        self._ref_valid = 0          # out[O_REF_*] hold references the hips were controlled to
+        self.blend_refusals = 0      # button presses refused while a set point blended
         self.ticks = 0
         self.fault_bits = 0
         self.last_tick_us = 0
@@ -97,6 +146,7 @@ class Loop:
         self._hw_pop = hw.pop_event
         self._hw_log = hw.log
         self._fsm_step = self.fsm.step
+        self._fsm_commit_ok = self.fsm.commit_ok
         self._sup_pre = self.sup.pre
         self._sup_post = self.sup.post
         self._sup_gate = self.sup.gate_forward
@@ -104,45 +154,92 @@ class Loop:
         self._torque = self.ctl.torque
         self._sample = spline.sample
 
-    # ------------------------------------------------------------------ background helpers
-    def _gain_tables(self, values):
-        names = F.STATE_NAMES
-        for s in range(12):
-            for r, role in ((0, "swing"), (1, "stance")):
-                pid = P.by_name("kp_%s_%s_nm_per_deg" % (names[s], role))
-                self.kp[s * 2 + r] = values[pid] if pid >= 0 else 0
-                pid = P.by_name("kd_%s_%s_nms_per_deg" % (names[s], role))
-                self.kd[s * 2 + r] = values[pid] if pid >= 0 else 0
-        # FAULT: hold where we are with the standing P gains, no derivative kick.
-        self.kp[F.FAULT * 2] = self.kp[F.STANDING * 2]
-        self.kp[F.FAULT * 2 + 1] = self.kp[F.STANDING * 2 + 1]
-
+    # ------------------------------------------------------------------ background
     def stage_params(self, values):
-        """Background: validate, build the inactive plan, switch at the FSM's safe point.
+        """Background: validate a candidate set and prepare it to run.
 
-        Returns the list of (pid, reason) rejections; empty means accepted (nothing is applied
-        otherwise)."""
+        Returns the list of (pid, reason) rejections; empty means accepted: the set is staged
+        (self.staged_seq is its sequence number) and the tick switches to it, whole, at the next
+        commit point the FSM declares (fsm.commit_ok, docs/fsm.md).  Until then the running set
+        governs everything.  A rejected candidate changes nothing, not even a set already
+        staged."""
         bad = P.validate(values)
         if bad:
             return bad
+        # Withdraw any staged plan before touching the spare: from here on the tick cannot
+        # commit, so the spare is not the running plan while it is rebuilt (an int store is
+        # atomic against the timer interrupt).
+        pending = self._pending_plan
+        self._pending_plan = -1
         spare = 1 - self.active_plan
+        seq = (self.staged_seq + 1) & 0xFFFF
         try:
-            gait.build(values, self.plans[spare])
+            derive_plan(values, seq, self.plans[spare])
         except ValueError:
+            if pending >= 0:
+                # the spare held the previous staged set, now partly overwritten: it is lost,
+                # so the newest accepted set is the running one again
+                self.values = self.running_values
+                self.staged_seq = self.running_seq
+                self.commit_states = 0
             return [(-1, P.R_INCONSISTENT)]
-        self.values = values
-        self._gain_tables(values)
-        self.sup.set_params(values)
+        self.values = self.plans[spare].values
+        self.staged_seq = seq
+        self.commit_states = self.fsm.commit_states(self.plans[spare])
         self._pending_plan = spare
-        self.fsm.set_plan(self.plans[spare])
         return []
+
+    @property
+    def staged(self):
+        """1 while an accepted set waits for its commit point."""
+        return 1 if self._pending_plan >= 0 else 0
 
     def background(self):
         self.hw.background()
         self.sup.background(self.fsm, self.meas)
-        if self._pending_plan >= 0 and not self.fsm.plan_pending:
-            self.active_plan = self._pending_plan
-            self._pending_plan = -1
+
+    # ------------------------------------------------------------------ commit (tick side)
+    def _commit(self):
+        # The one commit point: the staged plan - splines, set points, knee schedule, gains,
+        # supervisor envelope and lock time, the set and its seq/CRC - replaces the running one
+        # in this tick, before anything of this tick uses either.
+        i = self._pending_plan
+        new = self.plans[i]
+        self._pending_plan = -1
+        self.active_plan = i
+        self.fsm.plan = new
+        self.running_seq = new.seq
+        self.running_crc = new.crc
+        self.running_values = new.values
+        self.commit_states = 0
+        self.commits += 1
+        # A chair state whose set point moved: the reference travels from where it is now to
+        # the new set point on the seed's zero-velocity cubic (Table 4.4) over the set's
+        # transition time, instead of stepping.
+        self._blend_ms = 0
+        if self._ref_valid and F.is_static(self.fsm.state):
+            k = self.fsm.state * 2
+            out = self.out
+            bf = self._blend_from
+            moved = 0
+            for leg in range(2):
+                bf[leg] = out[O_REF_L + leg]
+                if bf[leg] != new.setpoint[k + (0 if leg == self.fsm.swing else 1)]:
+                    moved = 1
+            if moved:
+                self._blend_t = 0
+                self._blend_ms = new.duration_ms[F.SEATED_TO_BENT]
+
+    def _blend(self, leg, target):
+        t = self._blend_t
+        T = self._blend_ms
+        u = (t << _Q14) // T if T > 0 else _ONE_Q14
+        if u > _ONE_Q14:
+            u = _ONE_Q14
+        uu = (u * u) >> _Q14
+        h = 3 * uu - 2 * ((uu * u) >> _Q14)
+        a = self._blend_from[leg]
+        return a + (((target - a) * h) >> _Q14)
 
     # ------------------------------------------------------------------ the 1 kHz tick
     def tick(self):
@@ -168,7 +265,22 @@ class Loop:
                 self._back_held = 0
             ev = self._hw_pop()
 
-        # 2. sensors
+        # 2. a staged parameter set takes over here, whole, if the FSM says this is its
+        # commit point; the set-point blend it may start runs on the tick clock
+        if self._pending_plan >= 0 and (not self.hw.ready or self._fsm_commit_ok(
+                self.plans[self._pending_plan])):
+            self._commit()
+        if self._blend_t < self._blend_ms:
+            self._blend_t += 1
+            if fwd_edge or back_edge:
+                # a transition now would start its trajectory at the new set point while the
+                # hip is still on its way there: refused, like a knee-guard refusal
+                fwd_edge = 0
+                back_edge = 0
+                self.blend_refusals += 1
+                self.sup.cue = CUE_REJECTED
+
+        # 3. sensors
         self._hw_read(meas)
 
         # Boot: until the hardware layer reports ready (drives enabled, sensors valid) the loop
@@ -207,6 +319,7 @@ class Loop:
         if state == F.FAULT and fsm.changed:
             # controlled stop: hold the last reference (out still holds it), knees locked
             self._sup_hold(out, meas)
+            self._blend_ms = 0
         swing = fsm.swing
         plan = fsm.plan
         t = fsm.t_ms
@@ -222,12 +335,14 @@ class Loop:
                 kd = 0
             elif n:
                 self._sample(plan.coef, plan.traj[k * 2], n, t, ref)
-                kd = self.kd[k]
+                kd = plan.kd[k]
             else:
                 ref[0] = plan.setpoint[k]
+                if self._blend_t < self._blend_ms:
+                    ref[0] = self._blend(leg, ref[0])
                 ref[1] = 0
                 kd = 0
-            tau = self._torque(leg, self.kp[k], kd, ref[0], ref[1],
+            tau = self._torque(leg, plan.kp[k], kd, ref[0], ref[1],
                                meas[M_HIP_L + leg], meas[M_HIP_VEL_L + leg])
             if (sup.torque_off >> leg) & 1:
                 tau = 0             # no drive, or no trustworthy hip angle: nothing to command
@@ -243,6 +358,7 @@ class Loop:
         # (may override O_KNEE_CMD to lock), one-shot cue in O_CUE
         self._sup_post(out, self.ctl.flags, fsm)
         self._hw_actuate(out)
+        self._ref_valid = 1
 
         # 8. one log record per tick
         self._hw_log(self)

@@ -16,7 +16,8 @@
 #
 # Tick side (allocation-free, small ints only): pre(meas, out, fsm) before the FSM step, then
 # post(out, ctl_flags, fsm) after the controller.  Background: background(fsm, meas) (the reset),
-# set_params(values), note_params(source, slot_reasons).
+# note_params(source, slot_reasons).  The thresholds that follow the therapist's parameters
+# (walking envelope, knee-lock time) are read from fsm.plan, the running set.
 #
 # Log word (SD record field `faults`, bits 0..29): trips latched since the last reset in bits
 # 0..14, warnings seen since the last reset in bits 15..25, the first trip's code (T index + 1)
@@ -26,7 +27,6 @@ from array import array
 from firmware.compat import const
 from firmware import params as P
 from firmware.control import fsm as F
-from firmware.control import gait
 
 # ---- trips (bit index = position in the `faults` word) ---------------------------------------
 T_HIP_ENC = const(0x0001)      # hip encoder invalid or implausible (range, rate)
@@ -192,7 +192,7 @@ def faults_names(word):
 
 
 class Supervisor:
-    def __init__(self, values=None):
+    def __init__(self):
         self.trips = 0             # latched until reset
         self.warn = 0              # live this tick
         self.warn_seen = 0         # latched until reset
@@ -252,26 +252,16 @@ class Supervisor:
         self._reset_phase = 0      # 1 requested by the tick, 2 waiting for the tick to clear
         self._clear_req = 0
         self._cleared = 0
-        self.lock_timeout_ms = 500
-        self.env_lo = -35000
-        self.env_hi = 65000
-        self.set_params(values if values is not None else P.defaults())
 
     # ================================================================== background
-    def set_params(self, values):
-        """Background: thresholds that follow the therapist's parameters (Table 4.2)."""
-        self.lock_timeout_ms = values[P.P_KNEE_LOCK_TIMEOUT_MS] + _KNEE_LOCK_SLACK_MS
-        # Point 1 is the kinematic heel-strike angle extended by max_hip_extension_deg (an
-        # extension *beyond* it, docs/gait.md "Nodes"); the deepest planned extension is the
-        # smaller of points 1 and 2 (gait.node_angles, background float).
-        try:
-            a = gait.node_angles(values)
-            lo = int(min(a[0], a[1]) * 1000.0)
-        except ValueError:  # no feasible gait: the loop refuses the set anyway
-            lo = -values[P.P_MAX_HIP_EXTENSION_DEG]
-        self.env_lo = lo - ENVELOPE_MARGIN_MDEG
-        self.env_hi = (values[P.P_MAX_HIP_FLEXION_DEG] + values[P.P_FIRST_STEP_FLEXION_EXTRA_DEG]
-                       + ENVELOPE_MARGIN_MDEG)
+    def envelope(self, plan):
+        """(lo, hi) mdeg: the walking envelope around the planned extremes of `plan` (the plan
+        the FSM runs; the tick computes the same two sums inline)."""
+        return (plan.walk_lo_mdeg - ENVELOPE_MARGIN_MDEG, plan.walk_hi_mdeg + ENVELOPE_MARGIN_MDEG)
+
+    def lock_timeout(self, plan):
+        """ms a commanded-locked knee may read unlocked before T_KNEE_LOCK, under `plan`."""
+        return plan.lock_timeout_ms + _KNEE_LOCK_SLACK_MS
 
     def note_params(self, source, slot_reasons=None, newest_ok=1):
         """Boot: record how the parameter set was obtained (ParamStore.load()).  A damaged slot
@@ -375,6 +365,11 @@ class Supervisor:
             self._clear()
         sf = meas[_M_SENSOR_FLAGS]
         st = fsm.state
+        # The running set's limits, read from the plan the FSM runs (the loop switches the plan
+        # and everything derived from its set in one tick: docs/fsm.md).
+        plan = fsm.plan
+        env_lo = plan.walk_lo_mdeg - ENVELOPE_MARGIN_MDEG
+        env_hi = plan.walk_hi_mdeg + ENVELOPE_MARGIN_MDEG
         live = 0
         warn = 0
         vleg = -1
@@ -511,7 +506,7 @@ class Supervisor:
                     track_ms[leg] = 0
             else:
                 track_ms[leg] = 0
-            if walk and (a < self.env_lo or a > self.env_hi):
+            if walk and (a < env_lo or a > env_hi):
                 n = env_ms[leg] + 1
                 env_ms[leg] = n
                 if n > ENVELOPE_MS:
@@ -553,7 +548,7 @@ class Supervisor:
             if (kc & bit) and not (kl & bit) and (self._knee_seen_locked & bit):
                 n = self._lock_ms[leg] + 1
                 self._lock_ms[leg] = n
-                if n > self.lock_timeout_ms:
+                if n > plan.lock_timeout_ms + _KNEE_LOCK_SLACK_MS:
                     live |= T_KNEE_LOCK
             else:
                 self._lock_ms[leg] = 0

@@ -19,7 +19,7 @@
 #   handler.on_get_params()      -> (param_seq, values)  active stored values, len N_PARAMS
 #   handler.on_set_params(pairs) -> [(pid, reason), ...]  validate the active set with `pairs`
 #                                   applied; apply all or nothing; [] = applied
-#   handler.on_get_status()      -> sequence of ints in protocol.STATUS_FIELDS order
+#   handler.on_get_status()      -> dict: exactly the protocol.STATUS_FIELDS names -> int
 #
 # Authentication (docs/security.md, docs/protocol.md s.3.3): with an `auth` (firmware.auth
 # Authenticator) attached, every state-changing request (protocol.AUTHENTICATED: SET_PARAMS,
@@ -483,7 +483,7 @@ class BleLink:
     def _get_status(self, t, seq, body):
         if len(body) != 0:
             return self._bad_length(t, seq)
-        self._reply(P.T_STATUS, P.pack_fields(P.STATUS_FIELDS, self.handler.on_get_status()))
+        self._reply(P.T_STATUS, P.pack_status(self.handler.on_get_status()))
 
     def _set_telemetry(self, t, seq, body):
         if len(body) != 2:

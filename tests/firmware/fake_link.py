@@ -18,8 +18,12 @@ class Handler:
         return self.pset.stage(merge_pairs(self.pset.values, pairs))
 
     def on_get_status(self):
-        return [5, 0, 2, 2, 0, self.pset.generation, 80, 1, 0, 120, 0, 0, 3600,
-                self.pset.generation]
+        g = self.pset.generation
+        return {"state": 5, "swing": 0, "knee_l": 2, "knee_r": 2, "faults": 0,
+                "param_seq": g, "battery_pct": 80, "pilot_ok": 1, "held": 0,
+                "pilot_age_ms": 120, "log_lost": 0, "log_flags": 0, "uptime_s": 3600,
+                "param_saved_seq": g, "running_seq": g, "running_crc": 0,
+                "commit_states": 0}
 
 
 def replies(u):

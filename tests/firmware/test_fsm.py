@@ -33,6 +33,9 @@ class FakePlan:
         self.knee_default = array("i", [1] * (2 * n))
         self.knee_unlock_ms = array("i", [-1] * (2 * n))
         self.knee_lock_ms = array("i", [-1] * (2 * n))
+        self.setpoint = array("i", [0] * (2 * n))
+        for i in range(2 * n):
+            self.setpoint[i] = 1000 * i          # distinct per (state, role)
         d = self.duration_ms
         d[SEATED_TO_BENT] = 1000 * scale
         d[BENT_TO_SEATED] = 1000 * scale
@@ -649,28 +652,32 @@ def test_button_refused_without_lock_confirmation():
     assert f.state == STANDING_UP
 
 
-def test_set_plan_at_safe_point():
+def test_commit_point_per_state():
+    # docs/fsm.md "When a new parameter set takes effect": never in an active state or FAULT
+    # (the running set built that motion); always in the chair states (seated, bent forward:
+    # the weight is on the chair, the loop blends a moved set point); in standing and static
+    # split stance only when the new set keeps that state's set points.
     a = FakePlan()
-    b = FakePlan(2)
     rig = Rig(a)
     f = rig.fsm
-    f.set_plan(b)                              # seated is static: immediate
-    assert f.plan is b and f.plan_pending == 0
-    f.set_plan(a)
-    walk_to_split_stance(rig)
-    rig.run(DWELL_MS, 0)
-    rig.press_fwd()
-    f.set_plan(b)                              # mid-swing: deferred
-    assert f.plan is a and f.plan_pending == 1
-    t0 = rig.ticks
-    for _ in range(3 * STEP_MS):               # walk on while held: still no static state
-        rig.tick(0, 0, 1, 0)
-        if f.state == SSS:
-            break
-        assert f.plan is a
-    rig.run(2 * STEP_MS, 0)
-    assert f.state == SSS and f.plan is b and f.plan_pending == 0
-    assert rig.ticks > t0
+    same = FakePlan(2)
+    moved = FakePlan(2)
+    for s in (STANDING, SSS):
+        moved.setpoint[s * 2] = a.setpoint[s * 2] + 1000
+    for s in range(F.N_STATES):
+        f.state = s
+        if s in (SEATED, BENT_FORWARD):
+            want_same, want_moved = 1, 1
+        elif s in (STANDING, SSS):
+            want_same, want_moved = 1, 0
+        else:                                    # active states and FAULT
+            want_same, want_moved = 0, 0
+        assert f.commit_ok(same) == want_same, F.STATE_NAMES[s]
+        assert f.commit_ok(moved) == want_moved, F.STATE_NAMES[s]
+    f.state = SEATED
+    chair = (1 << SEATED) | (1 << BENT_FORWARD)
+    assert f.commit_states(same) == chair | (1 << STANDING) | (1 << SSS)
+    assert f.commit_states(moved) == chair
 
 
 def test_step_allocates_nothing():

@@ -18,6 +18,16 @@ SSS = F.STATIC_SPLIT_STANCE
 
 
 # ---- a minimal FSM stand-in for unit checks of pre()/post() ---------------------------------
+def _default_plan():
+    from firmware.control import gait
+    plan = gait.GaitPlan()
+    gait.build(P.defaults(), plan)
+    return plan
+
+
+_PLAN = _default_plan()
+
+
 class FakeFsm:
     def __init__(self, state=F.STANDING, swing=F.LEFT):
         self.state = state
@@ -26,6 +36,7 @@ class FakeFsm:
         self.fault_from = state
         self.changed = 0
         self.resets = []
+        self.plan = _PLAN
 
     def fault_landing(self):
         return self.fault_from, 0
@@ -237,12 +248,12 @@ def test_sustained_saturation_trips():
 def test_knee_lock_not_confirmed_in_time():
     sup, fsm, meas, out = learned_sup()
     meas[L.M_KNEE_LOCKED] = 2         # left clutch dropped out of "locked" while commanded
-    feed(sup, fsm, meas, out, sup.lock_timeout_ms)
+    feed(sup, fsm, meas, out, sup.lock_timeout(fsm.plan))
     assert sup.trips == 0
     feed(sup, fsm, meas, out, 1)
     assert sup.trips & S.T_KNEE_LOCK
     # the default timeout covers the seed's 200 ms clutch delay (Section 4.8) with margin
-    assert sup.lock_timeout_ms > 200
+    assert sup.lock_timeout(fsm.plan) > 200
 
 
 def test_knee_never_locked_since_boot_does_not_trip():
@@ -346,7 +357,7 @@ def test_tracking_error_bound_in_active_states():
 def test_walking_envelope():
     sup, fsm, meas, out = learned_sup(offset=0)
     fsm.state = F.SINGLE_STANCE
-    hi = sup.env_hi
+    hi = sup.envelope(fsm.plan)[1]
     # default Table 4.2: 35 deg max flexion + 5 deg first-step extra + 25 deg margin
     assert hi == 65000
     for a in range(1000, hi + 2000, 1500):
@@ -467,19 +478,35 @@ def test_damaged_parameter_slot_is_reported():
     assert sup3.note_params("defaults", [P.R_BAD_CRC, P.R_BAD_CRC]) == 1
 
 
-def test_envelope_follows_the_therapist_parameters():
+def test_envelope_follows_the_running_plan():
+    # The walking envelope is the running plan's planned extremes widened by the margin: it
+    # follows the plan the FSM runs, never parameters that are only staged (issue 11).
+    from firmware.control import gait
     v = P.defaults()
     v[P.P_MAX_HIP_FLEXION_DEG] = 25000
     v[P.P_MAX_HIP_EXTENSION_DEG] = 5000
-    sup = Supervisor(v)
-    assert sup.env_hi == 25000 + v[P.P_FIRST_STEP_FLEXION_EXTRA_DEG] + S.ENVELOPE_MARGIN_MDEG
+    plan = gait.GaitPlan()
+    gait.build(v, plan)
+    sup = Supervisor()
+    lo, hi = sup.envelope(plan)
+    assert hi == 25000 + v[P.P_FIRST_STEP_FLEXION_EXTRA_DEG] + S.ENVELOPE_MARGIN_MDEG
     # max_hip_extension_deg is extension beyond the kinematic heel strike (docs/gait.md
     # "Nodes"): the deepest planned extension is the end of double stance, kinematic point 2
     # minus the 5 deg
-    from firmware.control import gait
     k = gait.kinematics(v)
     want = (min(k["p1"], k["p2"]) - 5.0) * 1000 - S.ENVELOPE_MARGIN_MDEG
-    assert abs(sup.env_lo - want) <= 1
+    assert abs(lo - want) <= 1
+    # the tick uses the same envelope: a hip just inside passes, just outside trips
+    fsm = FakeFsm(F.SINGLE_STANCE)
+    fsm.plan = plan
+    for angle, trips in ((hi - 100, 0), (hi + 100, 1)):
+        sup = Supervisor()
+        meas = new_meas(angle, 1000, 0, 0)
+        out = new_out()
+        out[L.O_REF_L] = angle
+        out[L.O_REF_R] = 1000
+        feed(sup, fsm, meas, out, S.ENVELOPE_MS + 5)
+        assert bool(sup.trips & S.T_ENVELOPE) == bool(trips), angle
 
 
 def test_landing_from_measured_posture():

@@ -74,7 +74,7 @@ class Handler:
         return self.pset.stage(merge_pairs(self.pset.values, pairs))
 
     def on_get_status(self):
-        return [0] * len(P.STATUS_FIELDS)
+        return dict([(f[0], 0) for f in P.STATUS_FIELDS])
 
 
 frames_st = st.lists(

@@ -70,7 +70,7 @@ class Handler:
         return errs
 
     def on_get_status(self):
-        return [0] * len(P.STATUS_FIELDS)
+        return dict([(f[0], 0) for f in P.STATUS_FIELDS])
 
 
 def rig(counter=0):

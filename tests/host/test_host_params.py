@@ -46,8 +46,10 @@ class ParamHandler:
         self.pset.stage(values)
         self.refuse = refuse
         self.set_calls = 0
-        self.status = [5, 0, 2, 2, 0, 0, 90, 1, 0, 0, 0, 0, 12, 0]
+        self.status = dict([(f[0], 0) for f in P.STATUS_FIELDS])
+        self.status.update(state=5, knee_l=2, knee_r=2, battery_pct=90, pilot_ok=1, uptime_s=12)
         self.saved_generation = 0
+        self.commit_at = None        # None: a set runs at once; else the generation that runs
 
     def on_get_params(self):
         return self.pset.generation, self.pset.values
@@ -66,9 +68,11 @@ class ParamHandler:
         return errs
 
     def on_get_status(self):
-        s = list(self.status)
-        s[5] = self.pset.generation
-        s[13] = self.saved_generation            # param_saved_seq: what the store holds
+        s = dict(self.status)
+        s["param_seq"] = self.pset.generation
+        s["param_saved_seq"] = self.saved_generation   # what the store holds
+        s["running_seq"] = self.pset.generation if self.commit_at is None else self.commit_at
+        s["running_crc"] = P.table_crc(self.pset.values)
         return s
 
     def persisted(self):
