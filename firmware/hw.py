@@ -260,6 +260,7 @@ class DriverHw:
         self._bg_flags = 0             # set by background() (log backlog, BLE stream errors)
         self._link_errs = 0
         self._sd_lost = 0
+        self._sd_params_seq = -1       # running_seq of the last parameter dump queued (-1: none)
         # bound methods stored once: the tick must not create them
         self._drive_tick = drives.tick
         self._sd_append = sdlog.append
@@ -455,8 +456,9 @@ class DriverHw:
 
     # ------------------------------------------------------------------ background side
     def background(self):
-        self.sd.background()
         sd = self.sd
+        self._log_running_params(sd)
+        sd.background()
         if sd.pending() * 16 >= sd.ring_blocks * 15:
             # the card has stalled longer than the ring is sized for (docs/drivers/sdlog.md:
             # 250 ms stalls are normal): 15/16 of the RAM ring waiting, records about to be lost
@@ -478,6 +480,25 @@ class DriverHw:
             d.enable()
         if not self.ready and d.enabled:
             self.ready = 1
+
+    def _log_running_params(self, sd):
+        # The running parameter set goes on the card (docs/card-layout.md "Parameter dump"):
+        # one dump block at boot and one whenever the tick switched to another set (the loop
+        # commits inside the tick; the records' param_seq marks the exact tick).  The three
+        # running_* are read between two reads of the seq, so a commit landing in between
+        # (the tick preempts the background) is caught and the dump retried next call, as it
+        # is while an earlier dump still waits for the card.
+        loop = self.loop
+        if loop is None:
+            return
+        seq = loop.running_seq
+        if seq == self._sd_params_seq:
+            return
+        crc = loop.running_crc
+        values = loop.running_values
+        tick = loop.ticks
+        if loop.running_seq == seq and sd.log_params(seq, crc, values, tick):
+            self._sd_params_seq = seq
 
     def _link_error_count(self):
         # background: BLE byte-stream errors seen by the parser and the link (docs/protocol.md)

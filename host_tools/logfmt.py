@@ -398,15 +398,20 @@ class _RamDev:
 
 
 def looks_like_card(image):
-    """True if the image is a whole card: more than LOG_FIRST_BLOCK blocks, and no intact log
-    block before the log region (a log-region image has its log from block 0)."""
-    n = len(image) // BS
-    if n <= CARD.LOG_FIRST_BLOCK:
-        return False
-    for k in range(CARD.LOG_FIRST_BLOCK):
+    """True if the image is a whole card: no intact log block before the log region's start
+    (a log-region image has its log from its block 0), and either something beyond that start
+    or a parameter slot / key record where the card layout puts them."""
+    from firmware import auth as A
+    from firmware import params as P
+
+    n = min(len(image) // BS, CARD.LOG_FIRST_BLOCK)
+    for k in range(n):
         if _header(image[k * BS:(k + 1) * BS]) is not None:
             return False
-    return True
+    pb = CARD.PARAM_FIRST_BLOCK * BS
+    kb = CARD.KEY_FIRST_BLOCK * BS
+    return (len(image) > CARD.LOG_FIRST_BLOCK * BS or image[pb:pb + 4] == P.SLOT_MAGIC
+            or image[kb:kb + 4] == A._MAGIC)
 
 
 def card_regions(image):

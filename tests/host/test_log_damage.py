@@ -61,7 +61,11 @@ def card():
     while not b.hw.ready and boot < 3000:
         b.run(1)
         boot += 1
-    b.run(2500 - boot)
+    b.run(1000 - boot)
+    # a parameter change over the app channel, committed by the loop while seated: the card
+    # gets a second parameter dump and the records' param_seq switches
+    b.app_push({"step_time_s": 1.1})
+    b.run(1500)
     for _ in range(200):
         if b.hw.sd.close() == 0:
             break
@@ -73,8 +77,12 @@ def card():
     assert ticks == list(range(b.loop.ticks)) and b.hw.sd.lost == 0, seed
     assert [blk["seq"] for blk in blocks] == list(range(len(blocks)))
     assert blocks[-1]["flags"] & 8 and blocks[-1]["count"] == 0      # BF_END block
+    rec_blocks = [i for i, blk in enumerate(blocks) if blk["count"]]
     return {"img": img, "blocks": blocks, "ticks": b.loop.ticks, "boot": boot, "seed": seed,
-            "by_tick": {r[0]: r for blk in blocks for r in blk["recs"]}}
+            "by_tick": {r[0]: r for blk in blocks for r in blk["recs"]},
+            # a damaged block's records are counted exactly when intact blocks with records
+            # lie on both sides of it: the first and last such block bound the exact range
+            "lo": rec_blocks[0], "hi": rec_blocks[-1], "bench": b}
 
 
 def _check(card, img, lost_blocks, expect):
@@ -128,14 +136,15 @@ def test_one_damage_is_found_counted_and_never_doubles_a_record(card, data):
     img = bytearray(card["img"])
     blocks = card["blocks"]
     n = len(blocks)                      # region blocks; the last one is the empty END block
+    lo, hi = card["lo"], card["hi"]
     kind = data.draw(st.sampled_from(KINDS), label="kind")
     if kind == "bitflip":
-        k = data.draw(st.integers(1, n - 3), label="block")
+        k = data.draw(st.integers(lo + 1, hi - 1), label="block")
         off = data.draw(st.integers(0, B - 1), label="byte")
         img[(LOG0 + k) * B + off] ^= 1 << data.draw(st.integers(0, 7), label="bit")
         _check(card, bytes(img), {k}, [("bad_block", LOG0 + k, blocks[k]["count"], True)])
     elif kind == "zero":
-        k = data.draw(st.integers(1, n - 3), label="block")
+        k = data.draw(st.integers(lo + 1, hi - 1), label="block")
         img[(LOG0 + k) * B:(LOG0 + k + 1) * B] = bytes(B)
         _check(card, bytes(img), {k}, [("hole", LOG0 + k, blocks[k]["count"], True)])
     elif kind == "dup_insert":
@@ -144,14 +153,14 @@ def test_one_damage_is_found_counted_and_never_doubles_a_record(card, data):
         img[at:at] = img[at - B:at]
         _check(card, bytes(img), set(), [("duplicate", LOG0 + k + 1, blocks[k]["count"], True)])
     elif kind == "dup_over":
-        k = data.draw(st.integers(0, n - 4), label="block")
+        k = data.draw(st.integers(lo, hi - 2), label="block")
         at = (LOG0 + k + 1) * B
         img[at:at + B] = img[at - B:at]
         _check(card, bytes(img), {k + 1},
                [("duplicate", LOG0 + k + 1, blocks[k]["count"], True),
                 ("missing", LOG0 + k + 2, blocks[k + 1]["count"], True)])
     elif kind == "remove":
-        k = data.draw(st.integers(1, n - 3), label="block")
+        k = data.draw(st.integers(lo + 1, hi - 1), label="block")
         del img[(LOG0 + k) * B:(LOG0 + k + 1) * B]
         _check(card, bytes(img), {k}, [("missing", LOG0 + k, blocks[k]["count"], True)])
     elif kind == "truncate":
@@ -176,16 +185,15 @@ def test_one_damage_is_found_counted_and_never_doubles_a_record(card, data):
 @given(st.data())
 def test_several_damages_lose_only_the_damaged_blocks(card, data):
     blocks = card["blocks"]
-    n = len(blocks)
     # positions at least 3 blocks apart, applied from the highest down so that an insert or a
     # removal does not move a damage still to be applied
-    picks = data.draw(st.lists(st.integers(1, (n - 4) // 4), min_size=2, max_size=5,
-                               unique=True), label="slots")
+    slots = list(range(card["lo"] + 1, card["hi"] - 1, 4))
+    picks = data.draw(st.lists(st.sampled_from(slots), min_size=2, max_size=5, unique=True),
+                      label="blocks")
     img = bytearray(card["img"])
     lost = set()
     kinds = []
-    for slot in sorted(picks, reverse=True):
-        k = slot * 4
+    for k in sorted(picks, reverse=True):
         kind = data.draw(st.sampled_from(("bitflip", "zero", "dup_insert", "dup_over",
                                           "remove")), label="kind")
         at = (LOG0 + k) * B
@@ -239,3 +247,48 @@ def test_cli_refuses_a_damaged_card_unless_lenient(card, tmp_path, capsys):
     ticks = [int(r[0]) for r in rows]
     want = [t for i, blk in enumerate(blocks) if i != 2 for t in (r[0] for r in blk["recs"])]
     assert ticks == want            # each record once, in order; block 2's six are gone
+
+
+def _dumps(card):
+    """Independent read of the parameter-dump blocks (kind 1): after the 16-byte header,
+    <HIiH param_seq, table CRC, tick, n, then n int32 values (docs/card-layout.md)."""
+    out = []
+    img = card["img"]
+    for i, blk in enumerate(card["blocks"]):
+        if blk["kind"] != 1:
+            continue
+        base = (LOG0 + i) * B
+        pseq, crc, tick, n = struct.unpack_from("<HIiH", img, base + 16)
+        values = list(struct.unpack_from("<%di" % n, img, base + 28))
+        out.append((LOG0 + i, pseq, crc, tick, values))
+    return out
+
+
+def test_the_running_parameter_sets_are_on_the_card_and_in_the_summary(card, tmp_path, capsys):
+    from firmware import params as P
+
+    b = card["bench"]
+    dumps = _dumps(card)
+    boot_set = list(b.boot_values)
+    pushed = list(boot_set)
+    pushed[P.by_name("step_time_s")] = 1100        # 1.1 s in ms, the table's stored unit
+    assert [d[1] for d in dumps] == [0, 1]
+    assert dumps[0][4] == boot_set and dumps[1][4] == pushed
+    for _blk, _seq, crc, _tick, values in dumps:
+        # the protocol's table CRC: CRC-32 of the values as int32 little-endian in pid order
+        assert crc == binascii.crc32(struct.pack("<%di" % len(values), *values)) & 0xFFFFFFFF
+    # the records: param_seq 0 until the commit, 1 from then on, exactly once each
+    pseq = [card["by_tick"][t][25] for t in range(card["ticks"])]
+    switch = pseq.index(1)
+    assert pseq == [0] * switch + [1] * (card["ticks"] - switch)
+    records, rep = logfmt.decode_card(card["img"])
+    assert sorted(rep.params) == [0, 1] and rep.params[1].values == pushed
+    p = tmp_path / "sd.img"
+    p.write_bytes(card["img"])
+    assert main(["log", "summary", str(p)]) == 0
+    out = capsys.readouterr()[0]
+    assert ("parameters t 0.000-%.3f s (ticks 0..%d, %d records): param_seq 0, table CRC 0x%08x "
+            "(dump in block %d)" % ((switch - 1) / 1000, switch - 1, switch, dumps[0][2],
+                                    dumps[0][0])) in out
+    assert "param_seq 1, table CRC 0x%08x (dump in block %d); changed: step_time_s 1.2 -> 1.1" \
+        % (dumps[1][2], dumps[1][0]) in out
