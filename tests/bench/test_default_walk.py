@@ -23,7 +23,10 @@ DEFAULT = os.path.join(HERE, "..", "..", "hil_bench", "scenarios", "default.toml
 def rep(tmp_path_factory):
     sc = S.load(DEFAULT)
     assert sc.plant == "dynamic"
-    return R.run(sc, plant="dynamic", quiet=True, out=str(tmp_path_factory.mktemp("walk")))
+    out = str(tmp_path_factory.mktemp("walk"))
+    r = R.run(sc, plant="dynamic", quiet=True, out=out)
+    r["_out"] = out
+    return r
 
 
 def test_all_twelve_states_visited_and_back_in_the_chair(rep):
@@ -82,3 +85,23 @@ def test_log_complete(rep):
     assert rep["log"]["lost"] == 0
     assert rep["log"]["records"] == rep["ticks"]
     assert rep["log"]["error"] is None
+
+
+def test_the_card_decodes_clean_and_agrees_with_the_report(rep):
+    """out/sd.img is the whole card: the decoder finds no damage (the parameter slots and key
+    record are not log blocks), and the report's state transitions fall on the ticks where the
+    log's state changes, at tick / 1000 s (one time convention, docs/card-layout.md 5.2)."""
+    from host_tools import log_cmd
+
+    arr, lrep = log_cmd.read_image(os.path.join(rep["_out"], "sd.img"))
+    assert lrep.region == "card" and not lrep.damaged(), [d.line() for d in lrep.defects]
+    assert len(arr) == rep["ticks"]
+    t = log_cmd.timebase(arr["tick"])
+    segs = log_cmd.segments(arr["state"])
+    from_log = [[round(float(t[a]), 3), F.STATE_NAMES[segs[i - 1][2]], F.STATE_NAMES[s]]
+                for i, (a, _b, s) in enumerate(segs) if i]
+    assert from_log == rep["fsm"]["transitions"]
+    # the boot records (drives not yet enabled) are counted apart, so the summary's worst
+    # tracking error is a real one, not the 90 deg seated angle against a 0 reference
+    s = log_cmd.summarize(arr, lrep)
+    assert s["boot"]["records"] > 0 and s["tracking"]["l"]["max_abs"] < 45.0
