@@ -4,7 +4,8 @@
 # (readblocks / writeblocks / ioctl, 512-byte blocks, as micropython-lib's sdcard.py exposes it).
 #
 # The record schema is defined once here (RECORD_FIELDS); host_tools/logfmt.py and the app
-# telemetry (firmware/protocol.py T_TELEMETRY) import it.  Card and block layout: docs/card-layout.md.
+# telemetry (firmware/protocol.py T_TELEMETRY) import it.  Card and block layout:
+# docs/card-layout.md.
 #
 #   tick side  append(rec): packs the record into the block being filled in a RAM ring of
 #              512-byte blocks; a full block is handed to the background.  Allocation-free.
