@@ -118,8 +118,23 @@ def boot_mask(arr):
 
 def param_stretches(arr, rep):
     """[(start, end_exclusive, param_seq, ParamDump or None)]: the runs of the records'
-    param_seq field, each with the set's dump from the card (logfmt, KIND_PARAMS blocks)."""
-    return [(a, b, s, rep.params.get(s)) for a, b, s in segments(arr["param_seq"])]
+    param_seq field, each with the set's dump from the card (logfmt, KIND_PARAMS blocks).
+    param_seq restarts at every boot (the boot set is 0), so a stretch takes the dump with its
+    param_seq nearest on the card to its first record (a dump is written next to the switch)."""
+    import numpy as np
+    tick = np.asarray(arr["tick"], dtype=np.int64)
+    session = np.concatenate(([0], np.cumsum(np.diff(tick) <= 0)))   # a boot restarts tick
+    out = []
+    for a, b, key in segments(session * 65536 + np.asarray(arr["param_seq"], dtype=np.int64)):
+        s = key & 0xFFFF
+        near = None
+        if a < len(rep.record_blocks):
+            at = rep.record_blocks[a]
+            cands = [d for d in rep.dumps if d.seq == s]
+            if cands:
+                near = min(cands, key=lambda d: abs(d.block - at))
+        out.append((a, b, s, near))
+    return out
 
 
 def _changes(old, new, limit=8):

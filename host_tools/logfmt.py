@@ -82,7 +82,9 @@ class LogReport:
     lost: int = 0                   # records the firmware counted as dropped (all sessions)
     records: int = 0                # records output
     defects: list = field(default_factory=list)    # Defect, in card order
-    params: dict = field(default_factory=dict)     # param_seq -> ParamDump
+    params: dict = field(default_factory=dict)     # param_seq -> its first ParamDump
+    dumps: list = field(default_factory=list)      # every ParamDump, in card order
+    record_blocks: list = field(default_factory=list)  # card block of each record output
     notes: list = field(default_factory=list)      # facts that are not damage
     card: list = field(default_factory=list)       # the other regions of a whole-card image
 
@@ -239,6 +241,7 @@ class _Decoder:
         if h["kind"] == S.KIND_PARAMS:
             d = _param_dump(self.blk(k), bno)
             rep.params.setdefault(d.seq, d)
+            rep.dumps.append(d)
             if not d.crc_ok:
                 rep.notes.append("block %d: the parameter dump for param_seq %d has table CRC "
                                  "0x%08x but its values give another" % (bno, d.seq, d.crc))
@@ -282,6 +285,7 @@ class _Decoder:
         else:
             self.close_open(None)
         self.out.extend(recs)
+        rep.record_blocks.extend([bno] * len(recs))
         self.last_tick = recs[-1][_TICK] if recs else self.last_tick
         self.last_lost = h["lost"]
         self.open = []

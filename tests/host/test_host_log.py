@@ -210,3 +210,33 @@ def test_not_a_log_and_missing_output_are_one_line_errors(tmp_path, capsys):
     assert rc == 2 and "--csv OUT and/or --npz OUT" in err
     rc, _o, err = run(["log", "summary", tmp_path / "nope.img"], capsys)
     assert rc == 2 and "cannot read" in err
+
+
+def test_each_session_shows_its_own_boot_set(tmp_path, capsys):
+    """param_seq restarts at 0 on every boot: two sessions on one card, each with another boot
+    set, must each be shown with their own dump (firmware SdLog.log_params + resume)."""
+    from firmware import params as P
+    from firmware import protocol as PR
+
+    bdev = ramdisk.RamBlockDev(400)
+    sets = [list(P.defaults()), list(P.defaults())]
+    sets[1][P.by_name("step_time_s")] += 100
+    rec = array("i", [0] * S.N_FIELDS)
+    for session, values in enumerate(sets):
+        log = S.SdLog(bdev, 0, 400, ring_blocks=8, max_writes=8, resume=True)
+        assert log.log_params(0, PR.table_crc(values), values, 0) == 1
+        for tick in range(300):
+            rec[0] = tick
+            rec[1] = tick + 1              # FSM running: no boot records
+            log.append(rec)
+            log.background()
+        assert log.close() == 0
+    p = tmp_path / "two.img"
+    p.write_bytes(bytes(bdev.data[:log.next_block * S.BLOCK_SIZE + 2048]))
+    rc, out, err = run(["log", "summary", p], capsys)
+    assert rc == 0, err
+    lines = [ln for ln in out.splitlines() if ln.startswith("parameters ")]
+    assert len(lines) == 2 and "2 session(s)" in out
+    assert "table CRC 0x%08x" % PR.table_crc(sets[0]) in lines[0]
+    assert "table CRC 0x%08x" % PR.table_crc(sets[1]) in lines[1]
+    assert "changed: step_time_s 1.2 -> 1.3" in lines[1]
