@@ -440,12 +440,18 @@ def plot_tracking(arr, t, path):
     segs = segments(arr["state"])
     colors = _state_colors()
     onsets = fault_onsets(arr)
+    import numpy as np
+    boot = boot_mask(arr)
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(12, 6.5))
     seen = set()
     for ax, leg, name in zip(axes, ("l", "r"), ("left", "right")):
         _shade(ax, t, segs, colors, seen)
-        ax.plot(t, arr["hip_ref_%s_mdeg" % leg] / 1000.0, "--", lw=1.2, color="tab:green",
-                label="commanded")
+        for k, (a, b, on) in enumerate(x for x in segments(boot) if x[2]):
+            ax.axvspan(t[a], t[b - 1] + 0.001, color="grey", alpha=0.35, lw=0,
+                       label="boot: drives not enabled, no reference" if k == 0 else None)
+        ref = np.asarray(arr["hip_ref_%s_mdeg" % leg], dtype=np.float64) / 1000.0
+        ref[boot] = np.nan             # the boot records' 0 is not a commanded angle
+        ax.plot(t, ref, "--", lw=1.2, color="tab:green", label="commanded")
         ax.plot(t, arr["hip_%s_mdeg" % leg] / 1000.0, lw=1.0, color="tab:purple",
                 label="measured")
         _mark_faults(ax, t, onsets)
