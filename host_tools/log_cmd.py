@@ -72,8 +72,9 @@ def report_lines(path, rep):
 
 def damage_verdict(path, rep):
     n, exact = rep.records_lost_to_damage()
-    return ("%s: the log is damaged: %d defect(s), %s%d record(s) lost to the damage"
-            % (path, len(rep.defects), "" if exact else "at least ", n))
+    from host_tools.logfmt import lost_text
+    return ("%s: the log is damaged: %d defect(s), %s lost to the damage"
+            % (path, len(rep.defects), lost_text(n, exact)))
 
 
 def load(args):
@@ -377,11 +378,12 @@ def format_summary(path, s):
                                           TICK_BUDGET_US))
     out.extend(s["params"])
     d = s["defects"]
+    from host_tools.logfmt import lost_text
     out.append("image defects: %d bad block(s), %d sequence gap(s), torn final block: %s; "
-               "%d defect(s) in all, %s%d record(s) lost to damage"
+               "%d defect(s) in all, %s lost to damage"
                % (len(d["bad_blocks"]), len(d["seq_gaps"]),
                   "none" if d["torn_final"] is None else d["torn_final"], d["count"],
-                  "" if d["exact"] else "at least ", d["records_lost"]))
+                  lost_text(d["records_lost"], d["exact"])))
     out.extend("  " + line for line in d["lines"][:20])
     if len(d["lines"]) > 20:
         out.append("  ... %d defects in all" % len(d["lines"]))

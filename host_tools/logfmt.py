@@ -115,8 +115,14 @@ class LogReport:
                 (self.blocks, self.valid, self.empty, len(self.bad),
                  "none" if self.torn_final is None else self.torn_final, len(self.seq_gaps),
                  len(self.sessions), self.records, self.lost, len(self.defects),
-                 "" if not self.defects else
-                 " (%s%d record(s) lost to damage)" % ("" if exact else "at least ", n)))
+                 "" if not self.defects else " (%s lost to damage)" % lost_text(n, exact)))
+
+
+def lost_text(n, exact):
+    """'12 record(s)', 'at least 12 record(s)', or 'an unknown number of records'."""
+    if exact:
+        return "%d record(s)" % n
+    return "at least %d record(s)" % n if n else "an unknown number of records"
 
 
 def _blank(blk):
