@@ -119,6 +119,7 @@ def cmd_push(args):
         except L.LinkError as e:
             raise UsageError("%s; %s" % (e, _state_after_failure(link, base, values)))
         persisted = _confirm(link, ack, values, seq0)
+        running = _running(link, ack["param_seq"], P.table_crc(values), args.wait_active)
 
     for pid in changed:
         print("%s: %s -> %s %s" % (paramfile.name_of(pid), paramfile.value_text(pid, base[pid]),
@@ -128,7 +129,52 @@ def cmd_push(args):
           "CRC 0x%08x, param_seq %d -> %d; %s)" % (args.file, args.port, len(changed),
                                                    ack["table_crc"], seq0, ack["param_seq"],
                                                    persisted))
+    print(running)
+    if running.startswith("not running"):
+        return 1
     return 0
+
+
+def commit_point_text(mask):
+    """'seated, bent forward or standing' from STATUS commit_states (bit s = static state s)."""
+    from firmware.control import fsm as F
+    names = [F.STATE_NAMES[s].replace("_", " ") for s in range(F.N_STATES) if (mask >> s) & 1]
+    if not names:
+        return "(no commit point reported)"
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+
+
+def _running(link, param_seq, crc, wait_s):
+    """Whether the accepted set runs: 'running (...)', 'staged: takes effect ...' or, when
+    --wait-active ran out, 'not running ...'.  A set runs when STATUS running_seq reaches its
+    param_seq; a newer set accepted meanwhile (someone else pushed) is reported as such."""
+    from host_tools import link as L
+    from firmware.control import fsm as F
+    deadline = None if wait_s is None else time.monotonic() + wait_s
+    said = False
+    while True:
+        st = L.get_status(link)
+        if st["running_seq"] == param_seq & 0xFFFF:
+            if st["running_crc"] != crc:
+                raise UsageError("device runs param_seq %d but its table CRC 0x%08x differs "
+                                 "from the set sent (0x%08x): pull and check"
+                                 % (param_seq, st["running_crc"], crc))
+            return "running (running_seq %d, table CRC 0x%08x)" % (param_seq, crc)
+        if st["param_seq"] != param_seq & 0xFFFF:
+            return ("not running: the device accepted a newer set meanwhile (param_seq %d)"
+                    % st["param_seq"])
+        state = F.STATE_NAMES[st["state"]] if st["state"] < F.N_STATES else str(st["state"])
+        staged = ("staged, takes effect at the next %s (device now in %s; running_seq %d)"
+                  % (commit_point_text(st["commit_states"]), state.replace("_", " "),
+                     st["running_seq"]))
+        if deadline is None:
+            return staged
+        if time.monotonic() > deadline:
+            return "not running after %g s: %s" % (wait_s, staged)
+        if not said:
+            progress(staged + "; waiting (--wait-active)")
+            said = True
+        time.sleep(0.1)
 
 
 def _state_after_failure(link, base, values):
@@ -303,6 +349,10 @@ def register(sub):
                                    "set as one atomic transfer and confirm the device holds "
                                    "exactly it. Nothing is sent if any check fails.")
     pu.add_argument("file", metavar="FILE")
+    pu.add_argument("--wait-active", nargs="?", type=float, const=600.0, default=None,
+                    metavar="S", help="after the device accepted the set, wait until it runs "
+                    "(it takes effect at the FSM's next commit point, docs/fsm.md); give up "
+                    "with exit 1 after S seconds (default 600)")
     _link_args(pu)
     pu.set_defaults(func=cmd_push)
 

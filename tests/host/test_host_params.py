@@ -610,3 +610,41 @@ def test_push_lost_applied_ack_is_retried_safely(tmp_path, capsys):
         assert rc == 0, err
         assert dev.swallowed and dev.handler.set_calls == 1 and dev.link.app_dups >= 1
         assert dev_values(dev)[PR.P_MAX_HIP_FLEXION_DEG] == 30000
+
+
+def test_push_reports_staged_or_running_and_waits_for_the_commit(tmp_path, capsys):
+    # docs/fsm.md "When a new parameter set takes effect": the device accepts a set at once but
+    # runs it only at the FSM's next commit point; push says which, --wait-active waits.
+    with DeviceServer(key=KEY) as dev:
+        h = dev.handler
+        f = write(tmp_path, "max_hip_flexion_deg = 30\n")
+        rc, out, err = run(["params", "push", f, "--port", dev.url], capsys)
+        assert rc == 0, err
+        assert "running (running_seq %d" % h.pset.generation in out
+
+        # a device mid-step: the new set stays staged until standing / static split stance
+        h.commit_at = h.pset.generation
+        h.status["state"] = 9                                  # single stance
+        h.status["commit_states"] = (1 << 5) | (1 << 8)
+        f = write(tmp_path, "max_hip_flexion_deg = 31\n")
+        rc, out, err = run(["params", "push", f, "--port", dev.url], capsys)
+        assert rc == 0, err
+        assert ("staged, takes effect at the next standing or static split stance "
+                "(device now in single stance" in out)
+
+        # --wait-active gives up with exit 1 when the commit point never comes
+        f = write(tmp_path, "max_hip_flexion_deg = 32\n")
+        rc, out, err = run(["params", "push", f, "--port", dev.url, "--wait-active", "0.4"],
+                           capsys)
+        assert rc == 1 and "not running after 0.4 s" in out
+
+        # ... and returns as soon as the device switches to the set
+        f = write(tmp_path, "max_hip_flexion_deg = 33\n")
+        timer = threading.Timer(0.5, lambda: setattr(h, "commit_at", None))
+        timer.start()
+        rc, out, err = run(["params", "push", f, "--port", dev.url, "--wait-active", "20"],
+                           capsys)
+        timer.join()
+        assert rc == 0, err
+        assert "running (running_seq %d" % h.pset.generation in out
+        assert "waiting (--wait-active)" in err
