@@ -242,8 +242,10 @@ def _progress(b, runner, metrics, every_s, wall0):
 
 
 def run(scenario, plant=None, seed=None, realtime=False, out="out", ble=None, can_log=True,
-        can_interface=None, duration=None, quiet=False, values=None, progress_s=5.0, wired=None):
-    """Run `scenario` (a Scenario); returns the report dict (also written to out/)."""
+        can_interface=None, duration=None, quiet=False, values=None, progress_s=5.0, wired=None,
+        listeners=(), plots=True):
+    """Run `scenario` (a Scenario); returns the report dict (also written to out/).
+    listeners: callables f(bench) run after every tick (campaigns watch or act through them)."""
     plant = plant or scenario.plant
     seed = scenario.seed if seed is None else seed
     os.makedirs(out, exist_ok=True)
@@ -278,6 +280,8 @@ def run(scenario, plant=None, seed=None, realtime=False, out="out", ble=None, ca
     if pilot is not None:
         pilot.intent = "stay"
     n_fired = [0]
+    for fn in listeners:
+        b.tick_listeners.append(fn)
 
     if wired:
         print("bench: wired provisioning UART on %s" % b.expose_wired(wired), file=sys.stderr,
@@ -331,7 +335,8 @@ def run(scenario, plant=None, seed=None, realtime=False, out="out", ble=None, ca
         json.dump(report, f, indent=2)
     try:
         from hil_bench import report as R
-        R.plot_all(metrics.arrays(), out, b.loop.plans[b.loop.active_plan])
+        if plots:
+            R.plot_all(metrics.arrays(), out, b.loop.plans[b.loop.active_plan])
     except Exception as e:  # plots are a convenience: never lose the report over them
         print("bench: plots failed: %s" % e, file=sys.stderr)
     return report

@@ -70,6 +70,8 @@ _OVERRUN_US = const(1000)
 # Set-point blend after a parameter set took over in a chair state (docs/fsm.md "When a new
 # parameter set takes effect"): smoothstep h(u) = 3u^2 - 2u^3 in Q14, so every product stays
 # below 2**30 (u <= 2**14, u*u <= 2**28, |delta| <= 45000 mdeg times h <= 2**14 < 2**30).
+BLEND_MS_PER_DEG = const(40)
+BLEND_MIN_MS = const(100)
 _Q14 = const(14)
 _ONE_Q14 = const(16384)
 
@@ -214,8 +216,8 @@ class Loop:
         self.commit_states = 0
         self.commits += 1
         # A chair state whose set point moved: the reference travels from where it is now to
-        # the new set point on the seed's zero-velocity cubic (Table 4.4) over the set's
-        # transition time, instead of stepping.
+        # the new set point on the seed's zero-velocity cubic (Table 4.4), BLEND_MS_PER_DEG per
+        # degree of the larger move (peak 37.5 deg/s), instead of stepping.
         self._blend_ms = 0
         if self._ref_valid and F.is_static(self.fsm.state):
             k = self.fsm.state * 2
@@ -224,11 +226,15 @@ class Loop:
             moved = 0
             for leg in range(2):
                 bf[leg] = out[O_REF_L + leg]
-                if bf[leg] != new.setpoint[k + (0 if leg == self.fsm.swing else 1)]:
-                    moved = 1
+                d = new.setpoint[k + (0 if leg == self.fsm.swing else 1)] - bf[leg]
+                if d < 0:
+                    d = -d
+                if d > moved:
+                    moved = d
             if moved:
                 self._blend_t = 0
-                self._blend_ms = new.duration_ms[F.SEATED_TO_BENT]
+                ms = moved * BLEND_MS_PER_DEG // 1000
+                self._blend_ms = ms if ms > BLEND_MIN_MS else BLEND_MIN_MS
 
     def _blend(self, leg, target):
         t = self._blend_t
