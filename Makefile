@@ -11,7 +11,7 @@ NODE ?= node
 MPY_WASM := $(NODE) tools/mpy_wasm.mjs
 ARGS ?=
 
-.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign fuzz clean
+.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign push-campaign fuzz clean
 
 setup: $(VENV)/.stamp $(WASM_DIR)/.stamp
 
@@ -59,6 +59,12 @@ bench: setup
 # scenario, local processes (ARGS="--jobs 4", "--dask local", "--plant dynamic", ...)
 campaign: setup
 	$(PY) -m hil_bench.campaign $(ARGS)
+
+# Parameter pushes (docs/fsm.md "When a new parameter set takes effect"): a valid push in each of
+# the twelve states and at 10/50/90 % of the stepping states, invalid and unsigned pushes, on the
+# dynamic plant; out/push_campaign/ (ARGS="--plant ideal", "--jobs 4", "--only single").
+push-campaign: setup
+	$(PY) -m hil_bench.push_campaign $(ARGS)
 
 # docs/security.md s.8: >= 10^6 random and mutated frames through the firmware's BLE parser inside
 # the running control loop; writes out/fuzz.json, exit status 1 on any violation.

@@ -53,10 +53,12 @@ def telemetry_line(r):
 
 
 def status_line(s):
-    return ("status: %s swing %s knees %s/%s faults 0x%x param_seq %d battery %s pilot %s "
+    staged = s["running_seq"] != s["param_seq"]
+    return ("status: %s swing %s knees %s/%s faults 0x%x param_seq %d%s battery %s pilot %s "
             "(age %d ms, held %d) log lost %d flags 0x%x uptime %d s"
             % (_state_name(s["state"]), "LR"[s["swing"] & 1], _lock_name(s["knee_l"]),
                _lock_name(s["knee_r"]), s["faults"], s["param_seq"],
+               " (staged; running %d)" % s["running_seq"] if staged else " (running)",
                "?" if s["battery_pct"] == P.BATTERY_UNKNOWN else "%d %%" % s["battery_pct"],
                "ok" if s["pilot_ok"] else "LOST", s["pilot_age_ms"], s["held"], s["log_lost"],
                s["log_flags"], s["uptime_s"]))

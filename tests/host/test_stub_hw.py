@@ -148,3 +148,27 @@ def test_set_params_applies_all_or_nothing_and_counts_the_generation(seated_sess
     # the stack keeps running fault-free on the new plan
     s.run(500)
     assert s.loop.fault_bits == 0 and s.hw.sensor_flags == 0
+
+
+def test_status_reply_is_built_from_the_one_schema(seated_session):
+    # issue 11: the STATUS reply of firmware/hw.py is a dict by STATUS_FIELDS name; the names
+    # the handler gives and the schema the protocol packs are the same set, and the decoded
+    # reply says what the device runs
+    s = seated_session
+    st = s.hw.on_get_status()
+    assert sorted(st) == sorted(f[0] for f in PR.STATUS_FIELDS)
+    app = App(s)
+    t, body = app.request(PR.T_GET_STATUS, b"")
+    assert t == PR.T_STATUS and len(body) == PR.STATUS_LEN
+    d = PR.parse_status(body)
+    assert d["state"] == s.loop.fsm.state
+    assert d["running_seq"] == d["param_seq"] == s.loop.staged_seq
+    assert d["running_crc"] == P.table_crc(s.loop.running_values) and d["commit_states"] == 0
+    # a handler that forgets a field or invents one is refused, not packed misaligned
+    bad = dict(st)
+    del bad["uptime_s"]
+    with pytest.raises(KeyError):
+        PR.pack_status(bad)
+    bad = dict(st, extra=1)
+    with pytest.raises(KeyError):
+        PR.pack_status(bad)
