@@ -16,7 +16,8 @@ duration.  Three kinds of push:
             change nothing.
   unsigned  the valid set sent without the authentication trailer: NAK, nothing changes.
 
-Per case, measured on the bench (not taken from the firmware's own bookkeeping where the plant
+Falls and loaded-knee unlocks are judged on the dynamic plant only (the ideal plant has no leg
+loads and cannot fall).  Per case, measured on the bench (not taken from the firmware's own bookkeeping where the plant
 can say it): fall (plant), FAULT entered (FSM state), loaded-knee unlocks (plant-side metric),
 the tick and state at which the set started to run (the SD log's per-record param_seq), and
 whether that moment is one the rule allows, judged from the two parameter sets themselves: a
@@ -173,7 +174,8 @@ def run_case(case, opts):
         problems.append("fall: %s" % (g["fall"],))
     if pusher.fault_at is not None:
         problems.append("FAULT at %.3f s" % pusher.fault_at)
-    if res["loaded_knee_unlocks"]:
+    if res["loaded_knee_unlocks"] and opts["plant"] == "dynamic":
+        # (the ideal plant has no leg loads: its knee metric counts every unlock)
         problems.append("%d loaded-knee unlock(s)" % res["loaded_knee_unlocks"])
     if case["kind"] == "valid":
         if pusher.commit is None:

@@ -30,6 +30,16 @@ def test_allowed_states_follow_the_set_points():
     same_posture[P.P_MAX_HIP_FLEXION_DEG] = 30000
     assert PC.allowed_states(old, same_posture) == {"seated", "bent_forward", "standing",
                                                     "static_split_stance"}
+    # a pure height change scales every segment: the node angles, hence the split-stance
+    # posture, do not change (Appendix A proportions)
     taller = list(old)
-    taller[P.P_PILOT_HEIGHT_M] = 1850                 # new step geometry: split stance moves
-    assert PC.allowed_states(old, taller) == {"seated", "bent_forward", "standing"}
+    taller[P.P_PILOT_HEIGHT_M] = 1850
+    assert "static_split_stance" in PC.allowed_states(old, taller)
+    # a new stance start (node 5) moves the front hip of static split stance
+    other = list(old)
+    other[P.P_STANCE_START_DEG] = 15000
+    assert PC.allowed_states(old, other) == {"seated", "bent_forward", "standing"}
+    # a new standing angle keeps split stance but not standing
+    lean = list(old)
+    lean[P.P_STANDING_ANGLE_DEG] = 3000
+    assert PC.allowed_states(old, lean) == {"seated", "bent_forward", "static_split_stance"}
