@@ -23,11 +23,10 @@ class Handler:
 
     def on_get_status(self):
         g = self.pset.generation
-        return {"state": 5, "swing": 0, "knee_l": 2, "knee_r": 2, "faults": 0,
-                "param_seq": g, "battery_pct": 80, "pilot_ok": 1, "held": 0,
-                "pilot_age_ms": 0, "log_lost": 0, "log_flags": 0, "uptime_s": 1,
-                "param_saved_seq": g, "running_seq": g, "running_crc": 0,
-                "commit_states": 0}
+        st = dict([(f[0], 0) for f in P.STATUS_FIELDS])
+        st.update(state=5, knee_l=2, knee_r=2, param_seq=g, battery_pct=80, pilot_ok=1,
+                  uptime_s=1, param_saved_seq=g, running_seq=g)
+        return st
 
 
 class Bench:
