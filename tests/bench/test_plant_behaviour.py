@@ -203,16 +203,19 @@ def test_seated_posture_reads_medical_angles():
 
 
 def test_realtime_factor_of_the_dynamic_plant():
+    # A sanity bound, not a benchmark (make bench measures speed): this thread's CPU time, so
+    # the other processes of a shared machine do not decide it (wall time here failed at
+    # 1.4 ms per step with both cores loaded).
     p = DynamicPlant(posture="standing")
     n = 3000
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     for _ in range(n):
         for leg in (0, 1):
             _pd(p, leg, 0.0)
         p.step()
-    wall = time.perf_counter() - t0
-    rtf = n * p.dt / wall
-    print("dynamic plant: %.1f us per 1 ms step, real-time factor %.0f" % (wall / n * 1e6, rtf))
+    cpu = time.thread_time() - t0
+    rtf = n * p.dt / cpu
+    print("dynamic plant: %.1f us CPU per 1 ms step, real-time factor %.0f" % (cpu / n * 1e6, rtf))
     assert rtf > 10.0  # typically ~35 on one core; bench target >= 20
 
 
