@@ -131,6 +131,8 @@ BUTTON_RETRY_MS = const(50)        # crutch resends an un-ACKed BUTTON (same seq
 BUTTON_RETRIES = const(5)          # ... this many times
 DEDUP_WINDOW_MS = const(1000)      # a pilot seq not newer than the last one within this window is a duplicate
 SET_STAGE_TIMEOUT_MS = const(2000) # a chunked SET_PARAMS must complete within this time
+REPLY_CACHE_MS = const(2000)       # a state-changing request's reply is resent for a byte-identical
+#                                    retry within this (> the app's 1 + 2 tries x 500 ms)
 TELEMETRY_MIN_PERIOD_MS = const(20)
 TELEMETRY_DEFAULT_PERIOD_MS = const(100)
 
@@ -140,7 +142,11 @@ SP_FIRST = const(0x01)       # SET_PARAMS flags: first chunk (discard anything s
 SP_MORE = const(0x02)        # ... more chunks follow: stage, do not apply yet
 SET_PAIR_FMT = "<Bi"         # pid u8, value int32 (stored units of firmware/params.py)
 SET_PAIR_LEN = const(5)
-MAX_SET_PAIRS = const(43)    # per frame: the ACK echo of 43 pairs fits MAX_BODY
+# Pairs per SET_PARAMS frame.  The applied ACK echoes every pair of the frame: ACK body =
+# acked type + seq (2) + result (1) + param_seq u16 + table_crc u32 + n u8 + 5 n = 10 + 5 n, and
+# 2 bytes are kept in reserve for one more u16 in that tail: 12 + 5 n <= MAX_BODY -> n <= 42.
+# (43 pairs fit a request, 217 bytes, but their echo, 225 bytes, would not fit a reply.)
+MAX_SET_PAIRS = const(42)
 MAX_STAGED_PAIRS = const(128)
 MAX_GET_COUNT = const(55)    # values per PARAMS frame
 ACK_APPLIED = const(0)

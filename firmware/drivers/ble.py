@@ -81,12 +81,19 @@ class BleLink:
         self.pilot_timeouts = 0
         # background-owned pilot state
         self._bg_held = 0
+        self._bg_timeouts = 0         # pilot_timeouts when the background last looked
         self._pilot_seq = -1
         self._pilot_seq_ms = 0
         self.crutch_battery = P.BATTERY_UNKNOWN
-        # app state
-        self._app_last = -1           # (type << 8) | seq of the last request answered
-        self._app_reply = None        # its reply, resent for a duplicate
+        # app state.  Reply cache (docs/protocol.md s.3.2): only the last STATE-CHANGING request
+        # (protocol.AUTHENTICATED) is remembered, as its whole frame (header, body, trailer, CRC),
+        # with its reply, for REPLY_CACHE_MS: a byte-identical resend (the app's retry after a
+        # lost reply) is answered from it and not acted on again.  Reads are always answered
+        # fresh.  Module status strings do not touch it (they can be forged, s.2.2).
+        self._app_req = None          # the cached request frame (bytes)
+        self._app_reply = None        # its reply (wire bytes)
+        self._app_req_ms = 0
+        self._last_wire = None        # reply of the request being handled
         self._staged = None           # pairs of a chunked SET_PARAMS
         self._staged_ms = 0
         self.telemetry_period_ms = 0
@@ -172,13 +179,6 @@ class BleLink:
         self._ev_head = nh
         return 1
 
-    def _release_all(self):
-        if self._bg_held & P.HELD_FWD:
-            self._push(P.EV_FWD_RELEASE)
-        if self._bg_held & P.HELD_BACK:
-            self._push(P.EV_BACK_RELEASE)
-        self._bg_held = 0
-
     def poll(self):
         """Background: read and parse up to max_bytes; dispatch complete frames and status
         strings.  Returns the number of frames handled."""
@@ -207,31 +207,26 @@ class BleLink:
 
     def _on_status(self, s):
         # RN4871 status strings (fact sheet section 3): %CONNECT,...%, %DISCONNECT%, %STREAM_OPEN%.
-        # The module does not say which peer (crutch or tablet) they concern, so both are
-        # treated conservatively: a partial frame is dropped, and on a disconnect every held
-        # button is released (the heartbeat watchdog backs this up).
+        # They arrive IN BAND: the remote peer of a transparent UART can send the same 12 bytes
+        # "%DISCONNECT%" as the module (docs/security.md T10), so a status string must not be
+        # able to do anything a forger gains from.  They are counted (diagnostics) and drop the
+        # partial frame (a real disconnect truncates one; a forger can corrupt a frame in flight
+        # with any garbage byte anyway).  They do NOT release held buttons (a real crutch loss
+        # stops its heartbeats: the tick's PILOT_TIMEOUT_MS watchdog releases within 600 ms),
+        # reset the pilot sequence state, clear the reply cache or staged chunks, or stop
+        # telemetry (docs/protocol.md s.2.2).
         if s == b"DISCONNECT":
             self.disconnects += 1
             self.connected = 0
             self.deframer.reset()
-            self._release_all()
-            self._reset_session()
-            self.telemetry_period_ms = 0
         elif s == b"CONNECT" or s[:8] == b"CONNECT,":
             self.connects += 1
             self.connected = 1
             self.deframer.reset()
-            self._reset_session()
         elif s == b"STREAM_OPEN":
             self.stream_opens += 1
         else:
             self.status_other += 1
-
-    def _reset_session(self):
-        self._pilot_seq = -1
-        self._app_last = -1
-        self._app_reply = None
-        self._staged = None
 
     def _dispatch(self, f, n):
         vf = f[0]
@@ -266,10 +261,12 @@ class BleLink:
             # only BUTTON and HEARTBEAT are acted on (anything else: unknown_types)
             self._pilot(t, seq, f, P.HDR_LEN, end)
             return
+        req = None
         if t == P.T_SET_PARAMS or t == P.T_SET_TELEMETRY or t == P.T_PROVISION:
-            if not self._authorize(t, seq, f, end, flags):
+            req = bytes(f[0:n])       # the whole frame: the reply cache's key (s.3.2)
+            if not self._authorize(t, seq, f, end, flags, req):
                 return
-        self._app(t, seq, bytes(f[P.HDR_LEN:end]))
+        self._app(t, seq, bytes(f[P.HDR_LEN:end]), req)
 
     def _refuse(self, t, seq, reason):
         # A NAK of the frame as a whole that is NOT stored as the cached reply: the cache must
@@ -277,7 +274,12 @@ class BleLink:
         self.send(P.T_NAK, P.nak_body(t, seq, ((P.PID_FRAME, reason),)))
         return 0
 
-    def _authorize(self, t, seq, f, end, flags):
+    def _cached(self, req):
+        # the reply cache holds `req` (byte for byte) and is still fresh
+        return (req is not None and self._app_reply is not None and req == self._app_req
+                and _ms_since(self.now_ms, self._app_req_ms) < P.REPLY_CACHE_MS)
+
+    def _authorize(self, t, seq, f, end, flags, req):
         """The authentication gate of a state-changing request: 1 = go on, 0 = NAKed."""
         a = self.auth
         if t == P.T_PROVISION:
@@ -295,10 +297,9 @@ class BleLink:
         else:
             r = a.refuse_unsigned(self.now_ms)
         if r == A.A_OK:
-            self._app_last = -1   # a fresh counter is a fresh request, whatever its seq
             return 1
         if r == A.A_DUP:
-            if ((t << 8) | seq) == self._app_last and self._app_reply is not None:
+            if self._cached(req):
                 return 1          # the frame last accepted, resent: _app answers from the cache
             r = A.A_REPLAY
         if r == A.A_LOCKED:
@@ -330,6 +331,10 @@ class BleLink:
 
     def _pilot(self, t, seq, f, b0, b1):
         blen = b1 - b0
+        if self._bg_timeouts != self.pilot_timeouts:
+            # the tick's watchdog fired since the last pilot frame and released every button
+            self._bg_timeouts = self.pilot_timeouts
+            self._bg_held = 0
         if t == P.T_BUTTON:
             if blen != P.BUTTON_LEN:
                 self.length_errors += 1
@@ -357,7 +362,7 @@ class BleLink:
             if action == P.ACT_PRESS:
                 self._push(ev)
                 self._bg_held |= bit
-            elif self._bg_held & bit:  # already released by a heartbeat level or a disconnect
+            elif self._bg_held & bit:  # not already released by a heartbeat level
                 self._push(ev)
                 self._bg_held &= ~bit
             self.send(P.T_PILOT_ACK, bytes((t, seq)))
@@ -383,12 +388,14 @@ class BleLink:
             self.unknown_types += 1
 
     # ------------------------------------------------------------------ app channel
-    def _app(self, t, seq, body):
-        key = (t << 8) | seq
-        if key == self._app_last and self._app_reply is not None:
+    def _app(self, t, seq, body, req):
+        # req: the whole frame of a state-changing request (cached with its reply), else None:
+        # reads are answered fresh every time, so a reply is never older than its request
+        if self._cached(req):
             self.app_dups += 1  # the app resent a request whose reply it missed
             self._write(self._app_reply)
             return
+        self._last_wire = None
         try:
             if t == P.T_GET_INFO:
                 self._get_info(t, seq, body)
@@ -410,7 +417,10 @@ class BleLink:
         except Exception:  # a handler bug must not stop the link (background context)
             self.handler_errors += 1
             self._nak(t, seq, ((P.PID_FRAME, params.R_INCONSISTENT),))
-        self._app_last = key
+        if req is not None:
+            self._app_req = req
+            self._app_reply = self._last_wire
+            self._app_req_ms = self.now_ms
 
     def _bad_length(self, t, seq):
         self.length_errors += 1
@@ -445,6 +455,12 @@ class BleLink:
             self._staged = None
             return self._bad_length(t, seq)
         flags, pairs = parsed
+        if len(P.ack_body(t, seq, P.applied_ack_extra(0, 0, pairs))) > P.MAX_BODY:
+            # the applied ACK echoes this frame's pairs: refuse, before anything is staged or
+            # applied, a frame whose success answer could not be sent (a NAK always means
+            # "nothing applied", s.4.6); MAX_SET_PAIRS keeps every conforming frame below this
+            self._staged = None
+            return self._bad_length(t, seq)
         if flags & ~(P.SP_FIRST | P.SP_MORE):
             self._staged = None
             return self._nak(t, seq, ((P.PID_FRAME, params.R_BAD_VERSION),))
@@ -526,13 +542,13 @@ class BleLink:
         self._ack(t, seq, struct.pack("<I", self.auth.key_id))
 
     def _reply(self, msg_type, body):
-        self._app_reply = self.send(msg_type, body)
+        self._last_wire = self.send(msg_type, body)
 
     def _ack(self, t, seq, extra):
-        self._app_reply = self.send(P.T_ACK, P.ack_body(t, seq, extra))
+        self._last_wire = self.send(P.T_ACK, P.ack_body(t, seq, extra))
 
     def _nak(self, t, seq, errs):
-        self._app_reply = self.send(P.T_NAK, P.nak_body(t, seq, errs))
+        self._last_wire = self.send(P.T_NAK, P.nak_body(t, seq, errs))
 
     # ------------------------------------------------------------------ transmit
     def _write(self, wire):

@@ -199,6 +199,10 @@ class BleModuleTwin:
 
     # --- app API --------------------------------------------------------------------------------
     def app_write(self, data):
+        """Bytes the app writes (a str is sent as its Latin-1 bytes: scenario files can write
+        `call = "app_write", args = ["%DISCONNECT%"]`, a forged module status string)."""
+        if isinstance(data, str):
+            data = data.encode("latin-1")
         self._from_peer(APP, data)
 
     def app_read(self):

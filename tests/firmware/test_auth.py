@@ -282,8 +282,12 @@ def test_unsigned_wrong_key_and_replayed_sets_are_refused_params_unchanged():
     # ... a resend of it (host retry) gets the cached ACK, not a second apply ...
     (t2, seq2, body2), = _exchange(u, link, good)
     assert t2 == P.T_ACK and body2 == body and h.calls == 1 and link.app_dups == 1
-    # ... once another request came between, the same bytes are a replay
+    # ... a read in between does not evict it (reads are answered fresh, never cached) ...
     _exchange(u, link, P.encode_frame(P.T_GET_STATUS, 5))
+    (t2, seq2, body2), = _exchange(u, link, good)
+    assert t2 == P.T_ACK and body2 == body and h.calls == 1 and link.app_dups == 2
+    # ... and after REPLY_CACHE_MS the same bytes are a replay
+    link.now_ms += P.REPLY_CACHE_MS
     assert _nak_reason(_exchange(u, link, good)) == P.R_REPLAY
     # a re-signed copy with an old counter and other values: replay too
     assert _nak_reason(_exchange(u, link, _wire(KEY, P.T_SET_PARAMS, 6, _set_body(30000),

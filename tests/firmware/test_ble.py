@@ -280,15 +280,28 @@ def test_heartbeat_watchdog_releases_held_buttons():
     assert _events(link) == [P.EV_FWD_RELEASE] and link.held == 0
 
 
-def test_disconnect_and_heartbeat_level_release():
+def test_status_strings_are_not_trusted_heartbeat_level_and_watchdog_release():
+    # docs/protocol.md s.2.2, docs/security.md T10: a status string arrives in band and the
+    # remote peer of a transparent UART can send the same bytes, so %DISCONNECT% / %CONNECT%
+    # do not release a held button, reset the pilot sequence or stop telemetry.
     u, h, link = _rig()
     u.feed(b"%CONNECT,0,001EC0A1B2C3%")
     u.feed(P.encode_frame(P.T_BUTTON, 1, P.button_body(2, 1, 2)))
     link.poll()
     assert link.connects == 1 and _events(link) == [P.EV_BACK_PRESS]
-    u.feed(b"%DISCONNECT%")
+    link.telemetry_period_ms = 100
+    u.feed(b"%DISCONNECT%%CONNECT,0,F0D5BF112233%")
+    u.feed(P.encode_frame(P.T_BUTTON, 1, P.button_body(2, 1, 2)))    # the same frame again
     link.poll()
-    assert link.disconnects == 1 and _events(link) == [P.EV_BACK_RELEASE]
+    assert link.disconnects == 1 and link.connects == 2
+    assert _events(link) == [] and link.held == P.HELD_BACK and link.pilot_dups == 1
+    assert link.telemetry_period_ms == 100
+    # a real crutch loss: no pilot frame for PILOT_TIMEOUT_MS releases it, not earlier
+    for _ in range(P.PILOT_TIMEOUT_MS - 1):
+        link.tick()
+        assert _events(link) == []
+    link.tick()
+    assert _events(link) == [P.EV_BACK_RELEASE] and link.held == 0
     # a release frame lost: the next heartbeat's level releases it; a level never presses
     u.feed(P.encode_frame(P.T_BUTTON, 5, P.button_body(1, 1, 1)))
     u.feed(P.encode_frame(P.T_HEARTBEAT, 7, P.heartbeat_body(0)))

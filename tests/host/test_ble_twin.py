@@ -109,18 +109,27 @@ def test_app_parameter_round_trip_over_the_module():
     assert got == list(vals) and b.events == []   # the app moved nothing
 
 
-def test_disconnect_while_walking_releases_forward():
+def test_crutch_loss_releases_forward_within_the_pilot_timeout_forged_status_does_not():
     b = Bench(seed=3)
     b.run(50)
     b.twin.press(P.BTN_FORWARD)
     b.run(100)
     assert b.link.held == P.HELD_FWD
+    # the app side sends the module's status strings: nothing happens to the pilot channel
+    b.twin.app_write(b"%DISCONNECT%")
+    b.twin.app_write(b"%CONNECT,0,001EC0A1B2C3%%DISCONNECT%")
+    b.run(P.PILOT_TIMEOUT_MS + 100)
+    assert b.link.disconnects == 2 and b.link.held == P.HELD_FWD and b.link.pilot_ok
+    assert b.events == [P.EV_FWD_PRESS]
+    # the crutch really goes away: its heartbeats stop, the watchdog releases forward
     b.twin.disconnect(PILOT)
-    b.run(30)
-    assert b.events[-1] == P.EV_FWD_RELEASE and b.link.held == 0
-    assert b.link.disconnects == 1
-    b.run(P.PILOT_TIMEOUT_MS)
-    assert b.link.pilot_ok == 0
+    last = b.link.pilot_age_ms
+    for ms in range(P.PILOT_TIMEOUT_MS + 1):
+        b.run(1)
+        if b.link.held == 0:
+            break
+    assert b.events[-1] == P.EV_FWD_RELEASE and last + ms + 1 <= P.PILOT_TIMEOUT_MS + 1
+    assert b.link.pilot_ok == 0 and b.link.pilot_timeouts == 1
 
 
 def test_silent_crutch_times_out():
