@@ -211,6 +211,7 @@ class Bench:
         self.scheduler = Scheduler(self.loop.tick, self.world_step, background=self.loop.background,
                                    twin_clock=self.clock, realtime=realtime)
         self.tick_listeners = []
+        self.app_client = None       # the bench's tablet (app_push), made on the first push
         self._setup_auth()           # issue 6 block below: key record, authenticator, wired link
 
     # ------------------------------------------------------------------ time
@@ -260,22 +261,25 @@ class Bench:
     def state_name(self):
         return F.STATE_NAMES[self.loop.fsm.state]
 
-    def app_push(self, settings):
-        """Send a parameter change over the app channel, as the tablet would: SET_PARAMS frames
-        with the named values (units as in the parameter table).  The device's answer (ACK with
-        echo, or NAK with reasons) is collected by `app_replies()`."""
-        pairs = []
-        for name, value in settings.items():
-            pid = P.by_name(name)
-            pairs.append((pid, P.from_value(pid, value)))
-        self._app_seq = (getattr(self, "_app_seq", 0) + 1) & 0xFF
-        for body in PR.set_params_chunks(pairs):
-            self.ble_twin.app_write(self.app_wire(PR.T_SET_PARAMS, self._app_seq, body))
-            self._app_seq = (self._app_seq + 1) & 0xFF
-        return {"pairs": pairs}
+    def app_push(self, settings, sign=True):
+        """Change parameters over the app channel the way a user does: host_tools' Link in the
+        bench's tablet (hil_bench/app_client.py) reads the device's set, merges `settings`
+        (names and units of the parameter table) and sends it as one atomic SET_PARAMS transfer,
+        signed with the bench key (sign=False: unsigned, the device refuses it).  Returns the
+        push's record at once; the bench fills it in as the client sees the device's answers
+        ("answer": queued / sending / ACK / NAK / timeout / error / unfinished, param_seq,
+        table_crc, errors, and every request's seq and reply seq in "exchanges").  Pushes queue
+        up and run one after the other; each takes about six request/reply round trips of the
+        BLE twin (~0.1-0.2 s of bench time)."""
+        if self.app_client is None:
+            from hil_bench.app_client import AppClient
+            self.app_client = AppClient(self, self.app_key, self.seed * 16 + 14)
+            self.tick_listeners.append(self.app_client.pump)
+        return self.app_client.push(settings, sign)
 
     def app_replies(self):
-        """Decoded app-channel frames received since the last call: [(type_name, body)]."""
+        """Decoded app-channel frames that reached the app side since the last call (whoever
+        sent the request: the bench's client or raw twin writes): [(type_name, body)]."""
         return [(PR.TYPE_NAMES.get(t, hex(t)) if hasattr(PR, "TYPE_NAMES") else t, body)
                 for t, _seq, body in self.ble_twin.app_frames()]
 
@@ -306,6 +310,8 @@ class Bench:
         return self.sd_twin.image()
 
     def close(self):
+        if self.app_client is not None:
+            self.app_client.close()
         if self.can_recorder is not None:
             self.can_recorder.close()
         if self.can_bridge is not None:
@@ -316,7 +322,8 @@ class Bench:
     # record lives on the SD twin at firmware.auth.KEY_FIRST_BLOCK (blocks 8-9), apart from the
     # parameter slots (0-3) and the log (64-): on a board it is internal flash.  The bench's
     # device comes out of "commissioning" holding the documented test key BENCH_KEY
-    # (docs/protocol.md s.9.4), so scenario pushes are signed like a provisioned tablet's.  The
+    # (docs/protocol.md s.9.4), so scenario pushes (app_push: host_tools' Link and Signer with
+    # that key in a key file) are signed like a provisioned tablet's.  The
     # wired provisioning link (the board's USB/REPL UART) is a second UART pair: its device end
     # is a BleLink(wired=True) sharing the authenticator, its host end `wired_uart_host`;
     # `expose_wired("pty" | "tcp:PORT")` makes it reachable for `host_tools key provision`.
@@ -331,7 +338,6 @@ class Bench:
             self.auth.provision(self.BENCH_KEY)
         self.hw.link.auth = self.auth
         self.app_key = self.BENCH_KEY
-        self._app_counter = self.auth.counter
         self.uart_wired_mcu, self.wired_uart_host = buses.UARTPair("mcu_usb", "usb_host")
         self.wired_link = ble.BleLink(self.uart_wired_mcu, self.hw, PR.CH_MASK_APP, 512,
                                       self.auth, True)
@@ -342,19 +348,6 @@ class Bench:
         # authenticator's lockout sees one clock
         self.wired_link.now_ms = self.hw.link.now_ms
         self.wired_link.poll()
-
-    def app_wire(self, msg_type, seq, body):
-        """Wire bytes of an app request signed with the bench's app key (state-changing types;
-        others unsigned), as a provisioned tablet sends them."""
-        if msg_type not in PR.AUTHENTICATED or self.app_key is None:
-            return PR.encode_frame(msg_type, seq, body)
-        import hashlib
-        import hmac
-
-        self._app_counter = max(self._app_counter, self.auth.counter) + 1
-        signed = PR.signing_bytes(msg_type, seq, body, self._app_counter)
-        tag = hmac.new(self.app_key, signed, hashlib.sha256).digest()[:PR.TAG_LEN]
-        return PR.encode_frame(msg_type, seq, body, PR.F_AUTH, self._app_counter, tag)
 
     def expose_wired(self, spec):
         """Expose the wired provisioning UART as a pty or TCP port; returns its description."""

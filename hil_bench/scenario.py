@@ -17,7 +17,9 @@ pilot can perceive (the device's posture and cues), like a person would use the 
 
     [[step]]
     at_s = 12.0                # absolute time instead of a state
-    push = { max_hip_flexion_deg = 32 }        # parameter push over the app channel
+    push = { max_hip_flexion_deg = 32 }        # parameter push over the app channel: the
+    #                          bench's tablet runs host_tools' Link (Bench.app_push); report.json
+    #                          records what it saw (ACK / NAK + reasons, param_seq, seqs)
 
     [[step]]
     at_s = 20.0
@@ -117,7 +119,8 @@ class Runner:
         self.since_ms = 0
         self.releases = []           # (due tick, button)
         self.injected = []           # dicts: what, at_s, state
-        self.pushes = []             # dicts: at_s, set, result
+        self.pushes = []             # dicts: at_s, set, result (the client's record, filled in
+        #                              as its requests are answered: hil_bench/app_client.py)
         self.done_at = None
         self.log = []
 

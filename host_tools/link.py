@@ -6,15 +6,20 @@ set_params_chunks, parse_*): the same code the firmware runs, no copy (docs/arch
 "Bench and host").  The port is opened with pyserial's serial_for_url, so a USB-UART
 (/dev/ttyUSB0), a bench TCP port (socket://127.0.0.1:7001), a pty path and loop:// all work.
 
-Request/response rules (docs/protocol.md, firmware/drivers/ble.py):
-- Every request gets a fresh 8-bit seq.  A retry resends the *same* bytes (same seq): the device
-  answers a duplicate (type, seq) with its cached reply instead of executing it again, so a retry
-  after a lost reply is safe for every request, SET_PARAMS included.
-- ACK/NAK name the request's type and seq; INFO/PARAMS/STATUS replies are matched by type (and,
-  for PARAMS, by the first pid asked for).
+Request/response rules (docs/protocol.md s.3.2, firmware/drivers/ble.py):
+- Every request gets a fresh 8-bit seq (the first one of a Link is random: nothing on the device
+  depends on it).  A retry resends the *same* bytes (same seq, same counter): the device answers
+  a read afresh, and a byte-identical state-changing request from its reply cache instead of
+  executing it again, so a retry after a lost reply is safe for every request, SET_PARAMS
+  included.
+- One request is outstanding at a time; replies received before it was sent are dropped
+  (drain).  ACK/NAK name the request's type and seq; INFO/PARAMS/STATUS replies are matched by
+  type (and, for PARAMS, by the first pid asked for).
 - A session starts with GET_INFO: it checks that the device's parameter table is the one this
-  host imports (TABLE_ID), and it makes the device's "last request" ours, so a stale cached reply
-  from a previous session can never be mistaken for an answer.
+  host imports (TABLE_ID) before any parameter is read or written by pid.
+- Time: `clock` (default time.monotonic) measures the reply timeouts.  The bench passes its
+  virtual clock and a port whose blocking read hands control to the bench
+  (hil_bench/app_client.py), so scenario pushes run this code in virtual time.
 - A parameter set longer than one frame is sent as SET_PARAMS chunks (SP_FIRST ... SP_MORE ...
   last).  The device only stages chunks and applies the whole set atomically when the last one
   arrives and validates; a link that drops mid-transfer leaves the staged part to expire
@@ -105,11 +110,16 @@ class Link:
     """A request/response connection to the device's app channel."""
 
     def __init__(self, url, timeout=DEFAULT_TIMEOUT_S, retries=DEFAULT_RETRIES,
-                 baudrate=BAUDRATE, port=None, signer="default"):
+                 baudrate=BAUDRATE, port=None, signer="default", clock=time.monotonic,
+                 first_seq=None, trace=None):
         """signer: a host_tools.key_cmd.Signer, None (never sign), or "default" (the default
         key file, ~/.config/phoenix/device.key or $PHOENIX_KEY, if it exists - loaded when the
-        first state-changing request needs it)."""
+        first state-changing request needs it).  clock: seconds, for the reply timeouts.
+        first_seq: the seq before the first request (default random).  trace: a list that gets
+        one dict per request answered (what, seq, tries, reply type and seq, time)."""
         self.url = url
+        self.clock = clock
+        self.trace = trace
         self.signer = signer
         self.auth_info = None    # the device's GET_AUTH answer, read once per session
         self.timeout = float(timeout)
@@ -123,7 +133,7 @@ class Link:
         self.deframer = P.Deframer()
         self._buf = b""
         self._pos = 0
-        self._seq = random.randrange(256)
+        self._seq = random.randrange(256) if first_seq is None else first_seq & 0xFF
         self.telemetry = []      # TELEMETRY frames seen while waiting for replies (monitor)
         self.status_strings = []  # module status strings (%...%) seen on the link
 
@@ -166,7 +176,7 @@ class Link:
         return len(data)
 
     def read_frame(self, deadline):
-        """Next CRC-checked frame before time.monotonic() reaches deadline, else None."""
+        """Next CRC-checked frame before self.clock() reaches deadline, else None."""
         d = self.deframer
         while True:
             while self._pos < len(self._buf):
@@ -175,7 +185,7 @@ class Link:
                     return Frame(bytes(d.frame[0:d.length]))
                 if d.ready == P.READY_STATUS:
                     self.status_strings.append(bytes(d.status[0:d.status_len]))
-            left = deadline - time.monotonic()
+            left = deadline - self.clock()
             if left <= 0:
                 return None
             self._fill(min(left, 0.05))
@@ -271,9 +281,9 @@ class Link:
             tag = signer.tag(P.signing_bytes(msg_type, seq, body, counter))
             wire = P.encode_frame(msg_type, seq, body, P.F_AUTH, counter, tag)
         self.drain()
-        for _attempt in range(1 + self.retries):
+        for attempt in range(1 + self.retries):
             self.write(wire)
-            deadline = time.monotonic() + self.timeout
+            deadline = self.clock() + self.timeout
             while True:
                 f = self.read_frame(deadline)
                 if f is None:
@@ -284,6 +294,7 @@ class Link:
                 if f.type in (P.T_ACK, P.T_NAK):
                     if len(f.body) < 2 or f.body[0] != msg_type or f.body[1] != seq:
                         continue  # answers an earlier request
+                    self._note(what, seq, attempt, f)
                     if f.type == P.T_NAK:
                         parsed = P.parse_nak(f.body)
                         errs = parsed[2] if parsed else []
@@ -295,9 +306,19 @@ class Link:
                         return f
                     continue
                 if reply_type is not None and f.type == reply_type and (match is None or match(f)):
+                    self._note(what, seq, attempt, f)
                     return f
+        self._note(what, seq, self.retries, None)
         raise LinkTimeout("no answer to %s from %s within %g s (%d tries)"
                           % (what, self.url, self.timeout, 1 + self.retries))
+
+
+    def _note(self, what, seq, attempt, f):
+        if self.trace is not None:
+            self.trace.append({"request": what, "seq": seq, "tries": attempt + 1,
+                               "reply": P.TYPE_NAMES.get(f.type, hex(f.type)) if f else None,
+                               "reply_seq": f.seq if f else None,
+                               "t_s": round(self.clock(), 3)})
 
 
 # --- device operations -------------------------------------------------------------------------

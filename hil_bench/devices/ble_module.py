@@ -120,6 +120,7 @@ class BleModuleTwin:
         self._last_mcu_due = 0
         self._last_air_due = 0
         self._app_rx = bytearray()
+        self._app_taps = []             # more app-side readers (bytearrays), see app_tap()
         self._app_deframer = P.Deframer()
         self.crutch = _Crutch(self)
         self.cmd_mode = False
@@ -210,6 +211,18 @@ class BleModuleTwin:
         self._app_rx = bytearray()
         return out
 
+    def app_tap(self):
+        """Another reader of what reaches the app side: a bytearray that every later byte is
+        appended to, besides app_read()'s buffer (the bench's scenario client reads it while a
+        host on the pty/TCP port reads app_read(), as two apps would both receive the
+        notifications).  The reader empties it; untap with app_untap()."""
+        tap = bytearray()
+        self._app_taps.append(tap)
+        return tap
+
+    def app_untap(self, tap):
+        self._app_taps = [t for t in self._app_taps if t is not tap]
+
     def app_frames(self):
         """Frames received by the app since the last call: [(type, seq, body)] (app channel
         only; the crutch's PILOT_ACKs that the module also broadcasts are skipped)."""
@@ -241,6 +254,8 @@ class BleModuleTwin:
             _, data = self._to_air.popleft()
             if self.connected[APP]:
                 self._app_rx.extend(data)
+                for tap in self._app_taps:
+                    tap.extend(data)
             if self.connected[PILOT]:
                 self.crutch.receive(data)
         if self.connected[PILOT]:

@@ -18,8 +18,9 @@ def test_bench_fixture_boots_and_obeys_the_pilot(bench):
 def test_app_channel_cannot_cause_motion(bench):
     # a parameter push over the app channel changes the gait, never the state
     bench.run(1500)
-    bench.app_push({"max_hip_flexion_deg": 32})
+    rec = bench.app_push({"max_hip_flexion_deg": 32})
     bench.run(500)
     assert bench.state == F.SEATED
+    assert rec["answer"] == "ACK" and bench.loop.values[1] == 32000
     replies = bench.app_replies()
     assert replies, "the device answers the push"

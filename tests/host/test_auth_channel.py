@@ -358,10 +358,12 @@ def test_bench_signs_pushes_refuses_unsigned_and_provisions_over_its_wired_uart(
     b.run(100)
     reps = b.app_replies()
     assert [t for t, _b in reps] == ["NAK"] and list(b.loop.values) == before
-    b.app_push({"max_hip_flexion_deg": 32})
-    b.run(200)
-    assert [t for t, _b in b.app_replies()] == ["ACK"]
+    rec = b.app_push({"max_hip_flexion_deg": 32})      # host_tools' Link, bench key file
+    b.run(400)
+    assert rec["answer"] == "ACK" and rec["crc_matches_sent"]
+    assert [t for t, _b in b.app_replies() if t in ("ACK", "NAK")] == ["ACK", "ACK"]
     assert b.loop.values[PR.P_MAX_HIP_FLEXION_DEG] == 32000
+    assert b.auth.counter >= 2 and b.auth.accepted == 2     # both chunks signed and accepted
     # wired provisioning: rotation signed with the bench key
     body = bytes((32,)) + KEY2
     b.wired_uart_host.write(ref_frame(P.T_PROVISION, 1, body, b.auth.counter + 1, b.BENCH_KEY))
