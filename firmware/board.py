@@ -40,6 +40,10 @@ DRIVE_NODES = (1, 2)
 PARAM_FIRST_BLOCK = 0
 LOG_FIRST_BLOCK = 64
 SD_RING_BLOCKS = 96     # 48 KiB: two back-to-back card stalls of 250 ms (docs/drivers/sdlog.md)
+# The crutch's own BLE-UART module, if the board fits two (docs/protocol.md s.1): its UART id, or
+# None for one module shared by crutch and tablet.  With two, pilot frames are accepted only from
+# the crutch's module and PILOT_ACKs reach only the crutch (docs/security.md, residual risk R5).
+PILOT_UART = None
 
 
 def _cs(name):
@@ -68,7 +72,8 @@ def build():
     # record outside the parameter slots; it is provisioned over the wired USB/REPL UART only.
     auth = Authenticator(KeyStore(sd))
     uart = machine.UART(6, 115200)
-    link = BleLink(uart, hw, auth=auth)
+    pilot_uart = machine.UART(PILOT_UART, 115200) if PILOT_UART is not None else None
+    link = BleLink(uart, hw, auth=auth, pilot_uart=pilot_uart)
     hw.link = link
     hw._pop = link.pop_event
     hw._link_tick = link.tick

@@ -482,11 +482,13 @@ class DriverHw:
 
     def _link_error_count(self):
         # background: BLE byte-stream errors seen by the parser and the link (docs/protocol.md)
-        df = self.link.deframer
         n = 0
-        for name in ("crc_errors", "cobs_errors", "escape_errors", "oversize", "runts",
-                     "length_errors", "status_errors"):
-            n += getattr(df, name, 0)
+        for df in (self.link.deframer, getattr(self.link, "pilot_deframer", None)):
+            if df is None:
+                continue          # one-module board: no second UART
+            for name in ("crc_errors", "cobs_errors", "escape_errors", "oversize", "runts",
+                         "length_errors", "status_errors"):
+                n += getattr(df, name, 0)
         for name in ("unknown_types", "version_errors", "length_errors", "bad_button"):
             n += getattr(self.link, name, 0)
         return n

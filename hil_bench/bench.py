@@ -98,7 +98,7 @@ def stand_in_dmp_image(n=mpu9250.DMP_IMAGE_SIZE):
 class Bench:
     def __init__(self, plant="dynamic", seed=0, values=None, realtime=False, can_log=None,
                  can_interface=None, can_channel="phoenix", posture="seated",
-                 boot_from_store=False, before_boot=None, battery_soc=0.9):
+                 boot_from_store=False, before_boot=None, battery_soc=0.9, ble_modules=2):
         self.seed = seed
         self.t = 0.0                        # simulated seconds
         self.clock = TwinClock()
@@ -156,9 +156,21 @@ class Bench:
         # realistic card: ~0.5 ms per write plus an occasional stall of 20..250 ms
         self.sd_twin = SdCardTwin(capacity=SD_BLOCKS, clock=now_us, seed=seed * 16 + 11,
                                   stall_prob=SD_STALL_PROB, stall_ms=(20, 250))
+        # ble_modules=2 (default): the crutch bonded to its own module on a second UART, the
+        # board option of docs/protocol.md s.1 - the tablet never receives the crutch's
+        # PILOT_ACKs nor can it inject a pilot frame.  ble_modules=1: the seed's one shared
+        # module (docs/security.md R5: every peer receives everything the firmware sends).
+        if ble_modules not in (1, 2):
+            raise ValueError("ble_modules must be 1 or 2")
         self.uart_mcu, self.uart_module = buses.UARTPair("mcu", "ble_module")
         self.uart_mcu.clock = self.clock
-        self.ble_twin = BleModuleTwin(self.uart_module, seed=seed * 16 + 12)
+        self.uart_pilot_mcu = self.uart_pilot_module = None
+        if ble_modules == 2:
+            self.uart_pilot_mcu, self.uart_pilot_module = buses.UARTPair("mcu_crutch",
+                                                                         "ble_crutch_module")
+            self.uart_pilot_mcu.clock = self.clock
+        self.ble_twin = BleModuleTwin(self.uart_module, seed=seed * 16 + 12,
+                                      pilot_uart=self.uart_pilot_module)
         self.led = LedTwin(clock=now_ms)
         self.buzzer = BuzzerTwin(clock=now_ms)
 
@@ -183,7 +195,7 @@ class Bench:
                            cue=feedback.Feedback(self.led, self.buzzer), store=store,
                            ticks_us=ticks_us, battery=bat,
                            deadline_ticks_us=self.fw_clock.ticks_us)
-        link = ble.BleLink(self.uart_mcu, self.hw)
+        link = ble.BleLink(self.uart_mcu, self.hw, pilot_uart=self.uart_pilot_mcu)
         self.hw.link = link
         self.hw._pop = link.pop_event
         self.hw._link_tick = link.tick

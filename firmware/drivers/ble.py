@@ -59,12 +59,19 @@ def merge_pairs(values, pairs):
 
 class BleLink:
     def __init__(self, uart, handler, accept=P.CH_MASK_ALL, max_bytes=512, auth=None,
-                 wired=False):
+                 wired=False, pilot_uart=None):
         self.uart = uart
+        # Two-module board (docs/protocol.md s.1): the crutch's module on its own UART.  Then
+        # pilot frames are accepted only from pilot_uart and PILOT_ACKs go only there, app frames
+        # only from `uart`: the tablet's module never carries (or receives) a pilot frame.
+        self.pilot_uart = pilot_uart
+        self.pilot_deframer = P.Deframer() if pilot_uart is not None else None
         self.handler = handler
         self.auth = auth              # firmware.auth.Authenticator, or None (unsecured link)
         self.wired = wired            # the wired provisioning link (USB/REPL UART), not BLE
         self.accept = accept          # channels this UART may carry (two-module boards: one each)
+        if pilot_uart is not None:
+            self.accept = accept & ~P.CH_MASK_PILOT
         self.max_bytes = max_bytes    # bytes parsed per poll()
         self._rx = bytearray(_RX_CHUNK)
         self.deframer = P.Deframer()
@@ -180,11 +187,15 @@ class BleLink:
         return 1
 
     def poll(self):
-        """Background: read and parse up to max_bytes; dispatch complete frames and status
-        strings.  Returns the number of frames handled."""
-        uart = self.uart
+        """Background: read and parse up to max_bytes (per UART); dispatch complete frames and
+        status strings.  Returns the number of frames handled."""
+        frames = self._poll(self.uart, self.deframer, self.accept)
+        if self.pilot_uart is not None:
+            frames += self._poll(self.pilot_uart, self.pilot_deframer, P.CH_MASK_PILOT)
+        return frames
+
+    def _poll(self, uart, d, accept):
         rx = self._rx
-        d = self.deframer
         frames = 0
         budget = self.max_bytes
         while budget > 0:
@@ -200,12 +211,12 @@ class BleLink:
                 i = d.feed(rx, i, n)
                 if d.ready == P.READY_FRAME:
                     frames += 1
-                    self._dispatch(d.frame, d.length)
+                    self._dispatch(d.frame, d.length, accept)
                 elif d.ready == P.READY_STATUS:
-                    self._on_status(bytes(d.status[0:d.status_len]))
+                    self._on_status(bytes(d.status[0:d.status_len]), d)
         return frames
 
-    def _on_status(self, s):
+    def _on_status(self, s, d):
         # RN4871 status strings (fact sheet section 3): %CONNECT,...%, %DISCONNECT%, %STREAM_OPEN%.
         # They arrive IN BAND: the remote peer of a transparent UART can send the same 12 bytes
         # "%DISCONNECT%" as the module (docs/security.md T10), so a status string must not be
@@ -218,17 +229,17 @@ class BleLink:
         if s == b"DISCONNECT":
             self.disconnects += 1
             self.connected = 0
-            self.deframer.reset()
+            d.reset()
         elif s == b"CONNECT" or s[:8] == b"CONNECT,":
             self.connects += 1
             self.connected = 1
-            self.deframer.reset()
+            d.reset()
         elif s == b"STREAM_OPEN":
             self.stream_opens += 1
         else:
             self.status_other += 1
 
-    def _dispatch(self, f, n):
+    def _dispatch(self, f, n, accept):
         vf = f[0]
         t = f[1]
         seq = f[2]
@@ -236,7 +247,7 @@ class BleLink:
         if ch < 0:
             self.unknown_types += 1
             return
-        if not (self.accept & (1 << ch)):
+        if not (accept & (1 << ch)):
             self.wrong_channel += 1
             return
         end = P.HDR_LEN + f[3]  # the deframer checked LEN against the frame length
@@ -551,8 +562,10 @@ class BleLink:
         self._last_wire = self.send(P.T_NAK, P.nak_body(t, seq, errs))
 
     # ------------------------------------------------------------------ transmit
-    def _write(self, wire):
-        n = self.uart.write(wire)
+    def _write(self, wire, uart=None):
+        if uart is None:
+            uart = self.uart
+        n = uart.write(wire)
         if n is None or n < len(wire):
             self.tx_short += 1
         self.tx_frames += 1
@@ -564,7 +577,7 @@ class BleLink:
         seq = self._tx_seq[ch]
         self._tx_seq[ch] = (seq + 1) & 0xFF
         wire = P.encode_frame(msg_type, seq, body, flags, counter, tag)
-        self._write(wire)
+        self._write(wire, self.pilot_uart if ch == P.CH_PILOT else None)
         return wire
 
     def telemetry_due(self):

@@ -103,9 +103,18 @@ class _Crutch:
 
 
 class BleModuleTwin:
+    """uart: the module's end of the firmware's UART.  pilot_uart=None: ONE module shared by the
+    crutch and the tablet (seed Section 2.6): both peers' bytes reach `uart` and everything the
+    firmware writes reaches both peers - the tablet sees the crutch's PILOT_ACKs, the crutch sees
+    replies and telemetry.  pilot_uart given: TWO modules (docs/protocol.md s.1), the crutch
+    bonded to one on `pilot_uart`, the tablet to the other on `uart`; each peer reaches and
+    hears only its own module's UART.  One object models both so the knobs, the latency draws
+    and the crutch model stay the same; `$$$` command mode is modelled on `uart` only."""
+
     def __init__(self, uart, seed=0, mtu=23, latency_ms=(2, 12), connect=True,
-                 auto_heartbeat=True):
+                 auto_heartbeat=True, pilot_uart=None):
         self.uart = uart
+        self.pilot_uart = pilot_uart
         self.rng = random.Random(seed)
         self.mtu = mtu
         self.latency_ms = latency_ms
@@ -115,8 +124,8 @@ class BleModuleTwin:
         self.bit_error_prob = 0.0
         self.now_ms = 0
         self.connected = {PILOT: False, APP: False}
-        self._to_mcu = deque()          # (due_ms, peer or None, bytes)
-        self._to_air = deque()          # (due_ms, bytes) notifications from the MCU
+        self._to_mcu = deque()          # (due_ms, peer or None, bytes, module peer)
+        self._to_air = deque()          # (due_ms, bytes, module peer) notifications from the MCU
         self._last_mcu_due = 0
         self._last_air_due = 0
         self._app_rx = bytearray()
@@ -138,10 +147,12 @@ class BleModuleTwin:
         lo, hi = self.latency_ms
         return self.rng.randint(lo, hi)
 
-    def _queue_to_mcu(self, peer, data):
+    def _queue_to_mcu(self, peer, data, module=None):
+        # peer: whose bytes (None: the module's own); module: which module (PILOT or APP) they
+        # pass through - only matters with two modules
         due = max(self._last_mcu_due, self.now_ms + self._latency())
         self._last_mcu_due = due
-        self._to_mcu.append((due, peer, bytes(data)))
+        self._to_mcu.append((due, peer, bytes(data), module or peer or APP))
 
     def _from_peer(self, peer, data):
         """A peer's GATT write(s): fragmented into 1..MTU-3 byte pieces."""
@@ -164,15 +175,17 @@ class BleModuleTwin:
             if self.dup_prob and self.rng.random() < self.dup_prob:
                 self._queue_to_mcu(peer, chunk)
 
-    def _status(self, text):
-        self._queue_to_mcu(None, ("%" + text + "%").encode())
+    def _status(self, text, peer):
+        # the module about `peer` reports it (with one module: the one module, which does not
+        # say which peer it means)
+        self._queue_to_mcu(None, ("%" + text + "%").encode(), peer)
 
     def connect(self, peer):
         if self.connected[peer]:
             return
         self.connected[peer] = True
-        self._status("CONNECT,0,%s" % MACS[peer])
-        self._status("STREAM_OPEN")
+        self._status("CONNECT,0,%s" % MACS[peer], peer)
+        self._status("STREAM_OPEN", peer)
         if peer == PILOT:
             self.crutch.last_hb = self.now_ms - P.HEARTBEAT_PERIOD_MS  # heartbeat at once
 
@@ -182,11 +195,12 @@ class BleModuleTwin:
         self.connected[peer] = False
         # bytes of that peer still inside the module are lost mid-frame
         self._to_mcu = deque(c for c in self._to_mcu if c[1] != peer)
-        self._status("DISCONNECT")
+        self._status("DISCONNECT", peer)
 
     def garbage(self, n):
-        """A burst of n random bytes toward the firmware (line noise, a confused peer)."""
-        self._queue_to_mcu(None, bytes(self.rng.randrange(256) for _ in range(n)))
+        """A burst of n random bytes toward the firmware (line noise, a confused peer); with two
+        modules on the crutch's module's UART (the safety-relevant one)."""
+        self._queue_to_mcu(None, bytes(self.rng.randrange(256) for _ in range(n)), PILOT)
 
     # --- pilot API ----------------------------------------------------------------------------
     def press(self, button):
@@ -245,18 +259,21 @@ class BleModuleTwin:
 
     def _step(self):
         now = self.now_ms
+        split = self.pilot_uart is not None
         while self._to_mcu and self._to_mcu[0][0] <= now:
-            _, _, data = self._to_mcu.popleft()
-            self.uart.write(data)
+            _, _, data, module = self._to_mcu.popleft()
+            (self.pilot_uart if split and module == PILOT else self.uart).write(data)
             self.chunks_to_mcu += 1
         self._read_mcu()
+        if split:
+            self._read_pilot_mcu()
         while self._to_air and self._to_air[0][0] <= now:
-            _, data = self._to_air.popleft()
-            if self.connected[APP]:
+            _, data, module = self._to_air.popleft()
+            if self.connected[APP] and module != PILOT:
                 self._app_rx.extend(data)
                 for tap in self._app_taps:
                     tap.extend(data)
-            if self.connected[PILOT]:
+            if self.connected[PILOT] and module != APP:
                 self.crutch.receive(data)
         if self.connected[PILOT]:
             self.crutch.step(now)
@@ -284,8 +301,17 @@ class BleModuleTwin:
             data = seen[:k][len(self._tail):] if k > len(self._tail) else b""
             self._cmd_buf = seen[k + 3:]
         self._tail = seen[-2:]
+        self._notify(data, APP if self.pilot_uart is not None else None)
+
+    def _read_pilot_mcu(self):
+        data = self.pilot_uart.read()
+        if data:
+            self._notify(data, PILOT)
+
+    def _notify(self, data, module):
+        # MCU bytes -> notifications of <= MTU-3 bytes to the peer(s) of `module` (None: both)
         n = self.mtu - 3
         for i in range(0, len(data), n):
             due = max(self._last_air_due, self.now_ms + self._latency())
             self._last_air_due = due
-            self._to_air.append((due, data[i:i + n]))
+            self._to_air.append((due, data[i:i + n], module))

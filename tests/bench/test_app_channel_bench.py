@@ -69,3 +69,47 @@ def test_a_real_crutch_loss_releases_forward_within_the_pilot_timeout(walk):
     assert b.hw.link.pilot_timeouts == 1 and not b.hw.link.pilot_ok
     assert trace[-1][2] == F.STATIC_SPLIT_STANCE        # the walk stopped, standing
     assert trace[-1][3] <= LOST_AT_STEP + 1
+
+
+# ---------------------------------------------------------------- item 9: pilot frames
+def _pilot_frames_seen_by_the_app(ble_modules):
+    """Clicks on the crutch and a parameter push; -> (pilot frames the app side received,
+    PILOT_ACKs the crutch received, events the firmware queued, push record, bench)."""
+    import icd_client_path  # noqa: F401  (tests/host on sys.path for the ICD client)
+    import icd_client as C
+    b = Bench(plant="ideal", seed=5, ble_modules=ble_modules)
+    tap = b.ble_twin.app_tap()
+    b.run(300)
+    for _ in range(4):
+        b.press(P.BTN_BACKWARD)         # seated: backward does nothing but is acknowledged
+        b.run(120)
+        b.release(P.BTN_BACKWARD)
+        b.run(200)
+    rec = b.app_push({"max_hip_flexion_deg": 33})
+    b.run(400)
+    seen = C.frames(bytes(tap))
+    pilot_at_app = [f for f in seen if 0x10 <= f[0] < 0x20]
+    app_at_app = [f for f in seen if f[0] >= 0x20]
+    return pilot_at_app, app_at_app, b.ble_twin.crutch.acked, rec, b
+
+
+def test_two_modules_no_pilot_frame_reaches_the_app():
+    pilot, app, acked, rec, b = _pilot_frames_seen_by_the_app(2)
+    assert len(acked) == 8                 # every press and release acknowledged to the crutch
+    assert pilot == []                     # ... and none of it reaches the tablet
+    assert rec["answer"] == "ACK" and len(app) >= 6
+    # a BUTTON written by the tablet's module is not a pilot frame: dropped, no event
+    b.ble_twin.app_write(P.encode_frame(P.T_BUTTON, 77, P.button_body(P.BTN_FORWARD,
+                                                                      P.ACT_PRESS, 1)))
+    b.run(100)
+    assert b.hw.link.wrong_channel == 1 and b.state == F.SEATED and b.hw.link.held == 0
+    b.close()
+
+
+def test_one_shared_module_leaks_the_acks_residual_r5():
+    # the seed's topology: a transparent module sends every byte to every peer (docs/security.md
+    # R5); the leak is the crutch's button-frame timing, which STATUS `held` shows anyway
+    pilot, app, acked, rec, b = _pilot_frames_seen_by_the_app(1)
+    assert len(acked) == 8 and rec["answer"] == "ACK"
+    assert {f[0] for f in pilot} == {P.T_PILOT_ACK} and len(pilot) >= 8
+    b.close()

@@ -388,6 +388,29 @@ def test_accept_mask_separates_modules():
     assert _events(link) == [] and link.wrong_channel == 1
 
 
+def test_two_module_link_keeps_each_channel_on_its_uart():
+    # docs/protocol.md s.1: the crutch's module on its own UART (BleLink pilot_uart=...)
+    ua, up, h = FakeUart(), FakeUart(), Handler()
+    link = BleLink(ua, h, pilot_uart=up)
+    press = P.encode_frame(P.T_BUTTON, 1, P.button_body(1, 1, 1))
+    ua.feed(press)                                  # a "button" from the tablet's module
+    up.feed(P.encode_frame(P.T_GET_INFO, 2))        # an app request from the crutch's module
+    link.poll()
+    assert _events(link) == [] and link.wrong_channel == 2
+    assert _replies(ua) == [] and _replies(up) == []
+    up.feed(press)
+    ua.feed(P.encode_frame(P.T_GET_INFO, 3))
+    link.poll()
+    assert _events(link) == [P.EV_FWD_PRESS]
+    assert [r[0] for r in _replies(up)] == [P.T_PILOT_ACK]     # the ACK only to the crutch
+    assert [r[0] for r in _replies(ua)] == [P.T_INFO]          # the reply only to the tablet
+    up.feed(b"%DISC")                                          # each UART has its own parser
+    ua.feed(b"%CONNECT%")
+    up.feed(b"ONNECT%")
+    link.poll()
+    assert link.connects == 1 and link.disconnects == 1
+
+
 def test_telemetry_frame_carries_a_log_record():
     from firmware.drivers import sdlog
     u, h, link = _rig()
