@@ -36,7 +36,13 @@ INTRO = """\
   `s` (order of `firmware/control/fsm.py`) and role `r` (0 = swing / hip 1, 1 = stance / hip 2)
   is `KP_PID[2*s + r]` = `P_KP_BASE + 2*s + r`; Kd is `KD_PID[2*s + r]` (−1 for static states).
 - `TABLE_ID` = CRC-32 of every row's pid, name, unit and scale; it is stored with every
-  serialized set, so a set written by a firmware whose table means something else is refused.
+  serialized set, so a set written by a firmware whose table means something else is refused,
+  and sent in INFO (docs/protocol.md §4.4) so an app can check it knows the table. The exact
+  text: one entry `"<pid> <name> <unit> <scale>"` per row in pid order (decimal pid and scale,
+  single spaces), joined by `;`; the units are written as in `firmware/params.py`, with `*`
+  where this page shows `·` (`N*m/deg`). For this table: `0x{table_id:08X}`.
+- Every default, range and derived figure of the table that the prose below quotes is
+  generated from the table (`tools/gen_param_doc.py`), so the two cannot disagree.
 """
 
 TABLE_HEAD = """
@@ -57,24 +63,26 @@ in the table's order, with the ranges exactly as printed. The set points of the 
 are Table 4.3: seated → seated angle, bent forward → bent forward angle, standing → standing angle,
 static split stance → walking angle. Defaults:
 
-- `max_hip_extension_deg` = 10: Table 4.2 prints 0–10°, while Section 4.6 derives −22.65° for the
-  default pilot from the double-stance kinematics. The parameter is kept as printed, a
-  *magnitude of extension in degrees, 0..10*, with the default at the end nearest the
-  kinematics. The hip angle the gait actually commands at Table 4.1 point 1 is derived
-  separately by the gait (Appendix C with the pilot's segment lengths, `step_length_m`,
-  `front_ankle_flexion_deg` and `torso_angle_deg`); how the two are combined is documented by
-  the gait in `docs/gait.md`, not here.
-- `stance_start_deg` = 14.29: the value Section 4.6 derives for the default pilot (inside 0–20).
-- `max_hip_flexion_deg` = 35: Section 4.1 calls for an *exaggerated* peak flexion compared with
-  the clinical gait (CGA peak ≈ 30°, Fig. 4.2); 35 is inside 20–40.
-- `step_time_s` = 1.0: Appendix D: "With a step time of approximately one second". A step is one
-  single stance plus one double stance (the FSM's step, seed Section 4.3).
-- `double_stance_pct` = 20: percent of the step time spent in double stance; Section 4.7: "the
+- `max_hip_extension_deg` = {d_max_hip_extension_deg}: Table 4.2 prints {lo_max_hip_extension_deg}–{hi_max_hip_extension_deg}°, while Section 4.6 derives
+  −22.65° for the default pilot from the double-stance kinematics. The firmware reads the
+  parameter as extension *beyond* that kinematic heel-strike angle (Table 4.1 point 1 = the
+  Section 4.6 kinematics minus this value, docs/gait.md), so the default
+  {d_max_hip_extension_deg} commands the kinematic angle itself and the printed range adds up to {hi_max_hip_extension_deg}° of extension to it.
+- `stance_start_deg` = {d_stance_start_deg}: the Section 4.6 kinematics for the default pilot with the
+  {d_front_ankle_flexion_deg}° front-ankle allowance of that section (the seed's printed 14.29° omits it; docs/gait.md);
+  inside {lo_stance_start_deg}–{hi_stance_start_deg}.
+- `max_hip_flexion_deg` = {d_max_hip_flexion_deg}: Section 4.1 calls for an *exaggerated* peak flexion compared with
+  the clinical gait (CGA peak ≈ 30°, Fig. 4.2); inside {lo_max_hip_flexion_deg}–{hi_max_hip_flexion_deg}.
+- `step_time_s` = {d_step_time_s}: Appendix D speaks of "a step time of approximately one second"; the
+  default is longer so that double stance ({d_double_stance_pct} % = {ds_ms} ms) outlasts the clutch's
+  unlock + relock (Ch. 3 footnote; docs/bench.md §6). A step is one single stance plus one
+  double stance (the FSM's step, seed Section 4.3).
+- `double_stance_pct` = {d_double_stance_pct}: percent of the step time spent in double stance; Section 4.7: "the
   standard time in literature is approximately 20% of the cycle" (Table 4.1: 10 % of the cycle
   out of each 50 % step = 20 % of a step).
-- `time_to_max_flexion_pct` = 50: see *Timing definitions* below.
-- `walking_angle_deg` = 5, `standing_angle_deg` = 0, `seated_angle_deg` = 90,
-  `bent_forward_angle_deg` = 120: mid-range or upright values; the seed gives no defaults for
+- `time_to_max_flexion_pct` = {d_time_to_max_flexion_pct}: see *Timing definitions* below.
+- `walking_angle_deg` = {d_walking_angle_deg}, `standing_angle_deg` = {d_standing_angle_deg}, `seated_angle_deg` = {d_seated_angle_deg},
+  `bent_forward_angle_deg` = {d_bent_forward_angle_deg}: mid-range or upright values; the seed gives no defaults for
   the set points (Sections 4.4–4.5 only name them).
 
 **Pilot (pids 10–14)** — seed Appendix A: the model needs only the pilot's height and mass
@@ -96,29 +104,33 @@ height" (Section 2.3) but prints no numbers.
   `L_step = b + l_foot` gives 53.43 cm; which one the gait uses is decided in `docs/gait.md`.
   Measured range 0.20–0.80 m (the seed compares with 78 cm / 70 cm average steps). Whether a
   measured step is kinematically reachable is checked by the gait build, not here.
-- `front_ankle_flexion_deg` = 6 and `torso_angle_deg` = 6: Section 4.6 ("a meager 6° of
+- `front_ankle_flexion_deg` = {d_front_ankle_flexion_deg} and `torso_angle_deg` = {d_torso_angle_deg}: Section 4.6 ("a meager 6° of
   flexion", "with a 6° torso angle").
-- `knee_lock_lead_ms` / `knee_unlock_lead_ms` = 150, range 100–250: the wrap-spring clutch is
+- `knee_lock_lead_ms` / `knee_unlock_lead_ms` = {d_knee_lock_lead_ms} / {d_knee_unlock_lead_ms}, range {lo_knee_lock_lead_ms}–{hi_knee_lock_lead_ms}: the wrap-spring clutch is
   moved by a stepper and takes time to change (Ch. 3 footnote "around 100 ms"; Section 4.8 "This
   delay can be up to 200 ms. The delay must be accounted for in the software design."). The
   schedule commands the clutch this long before the seed's instant (e.g. "at the peak hip
   flexion").
-- `knee_lock_timeout_ms` = 500: a knee not confirmed in its commanded state after this long is a
-  fault (2.5 x the seed's worst-case 200 ms; the FSM's own default is the same).
-- `first_step_flexion_extra_deg` = 5: the first step's swing is "exaggerated ... to achieve toe
+- `knee_lock_timeout_ms` = {d_knee_lock_timeout_ms}: a knee not confirmed in its commanded state after this long is a
+  fault ({timeout_x} x the seed's worst-case 200 ms; the FSM's own default is the same).
+- `first_step_flexion_extra_deg` = {d_first_step_flexion_extra_deg}: the first step's swing is "exaggerated ... to achieve toe
   clearance" (Section 4.5); the seed gives no amount.
-- `transition_time_s` = 2.0, range 1–5 s: duration of the cubic zero-velocity transitions
+- `transition_time_s` = {d_transition_time_s}, range {lo_transition_time_s}–{hi_transition_time_s} s: duration of the cubic zero-velocity transitions
   (seated↔bent, standing up, sitting down, feet together; Section 4.5, Table 4.4); the seed
   gives no duration.
 
-**Gains (pids 23–62)** — per FSM state and role. Static states (seated, bent forward, standing,
-static split stance) run P only, "not tuned to forcefully hold the pilot but more to guide the
-pilot to that position" (Section 4.4): Kp 0.5 N·m/deg. Active states run PD "tuned for tracking
-the trajectory without causing discomfort" (Sections 4.3, 4.5): Kp 3 N·m/deg, Kd
-0.05 N·m·s/deg. The seed tuned them by hand with the pilot (Section 4.2) and prints no values, so
-these defaults are starting points for the bench. Ranges: Kp 0–5 N·m/deg
-(`KP_MAX_STORED` = {kp_max}), Kd 0–0.5 N·m·s/deg (`KD_MAX_STORED` = {kd_max}); the controller's
-overflow argument (`docs/fixed-point.md`) relies on these maxima.
+**Gains (pids 23–62)** — per FSM state and role; both roles of a state have the same default.
+Static states (seated, bent forward, standing, static split stance) run P only, "not tuned to
+forcefully hold the pilot but more to guide the pilot to that position" (Section 4.4); active
+states run PD "tuned for tracking the trajectory without causing discomfort" (Sections 4.3,
+4.5). The seed tuned them by hand with the pilot (Section 4.2, Ch. 6) and prints no values; the
+defaults were tuned on the bench's dynamic plant (docs/bench.md "Gains"): the seated states
+carry the torso against gravity, so bent forward needs a stiff hold although it is a static
+state; standing and static split stance stay loose; the walking states track.
+
+{gain_table}
+Ranges: Kp 0–{kp_max} N·m/deg (`KP_MAX_STORED` = {kp_max_stored}), Kd 0–{kd_max} N·m·s/deg (`KD_MAX_STORED` =
+{kd_max_stored}); the controller's overflow argument (`docs/fixed-point.md`) relies on these maxima.
 
 ## Timing definitions
 
@@ -147,7 +159,7 @@ rule is reported (once).
    of double stance phase 1 (Section 4.6), and the clutch needs the lead time to change; the seed
    states the condition itself (Ch. 3 footnote: the delay "is acceptable as long as the double
    stance period is greater than that"). A knee not relocked when single stance loads it
-   buckles. Example: 0.9 s x 5 % = 45 ms < 150 ms is refused. This makes part of Table 4.2's
+   buckles. Example: {lo_step_time_s} s x {lo_double_stance_pct} % = {ex_ds_ms} ms < {d_knee_lock_lead_ms} ms is refused. This makes part of Table 4.2's
    printed box unreachable (short steps with little double stance) — deliberately.
 2. **Knee timeout outlasts the leads**: `knee_lock_timeout_ms > knee_lock_lead_ms` and
    `> knee_unlock_lead_ms`, otherwise every normal clutch change would be reported as a fault.
@@ -157,8 +169,8 @@ rule is reported (once).
    trip this: 0.285 x height > 0.549 m above 1.926 m.
 
 Checked and found to need no rule with the current ranges: the swing knee's lock command falls
-after the swing starts (shortest time to peak = 0.9 s x 80 % x 35 % = 252 ms >= the longest
-lead, 250 ms); the set points are ordered (standing < seated < bent forward: the printed ranges
+after the swing starts (shortest time to peak = {lo_step_time_s} s x {ss_min_pct} % x {lo_time_to_max_flexion_pct} % = {peak_min_ms} ms >= the
+longest lead, {hi_knee_lock_lead_ms} ms); the set points are ordered (standing < seated < bent forward: the printed ranges
 are disjoint); stance start (≤ 20°) never exceeds max hip flexion (≥ 20°).
 
 ## Reason codes
@@ -223,8 +235,43 @@ def _fmt(pid, stored):
     return s
 
 
+def _facts():
+    """Every number the prose quotes, from the table."""
+    f = {"kp_max_stored": P.KP_MAX_STORED, "kd_max_stored": P.KD_MAX_STORED,
+         "kp_max": _num(P.KP_MAX_STORED / 1000), "kd_max": _num(P.KD_MAX_STORED / 1000),
+         "ser_len": P.SERIALIZED_LEN, "version": P.FORMAT_VERSION,
+         "slot_blocks": P.SLOT_BLOCKS, "rec_len": P.SLOT_RECORD_LEN, "slot_bytes": P.SLOT_BYTES}
+    for row in P.TABLE[:P.P_KP_BASE]:
+        pid, name = row[0], row[1]
+        f["d_" + name] = _fmt(pid, row[6])
+        f["lo_" + name] = _fmt(pid, row[4])
+        f["hi_" + name] = _fmt(pid, row[5])
+    d = P.defaults()
+    f["ds_ms"] = d[P.P_STEP_TIME_S] * d[P.P_DOUBLE_STANCE_PCT] // 10000
+    lo_step = P.TABLE[P.P_STEP_TIME_S][4]
+    lo_ds, hi_ds = P.TABLE[P.P_DOUBLE_STANCE_PCT][4], P.TABLE[P.P_DOUBLE_STANCE_PCT][5]
+    f["ex_ds_ms"] = lo_step * lo_ds // 10000
+    f["ss_min_pct"] = _num((10000 - hi_ds) / 100)
+    f["peak_min_ms"] = lo_step * (10000 - hi_ds) * P.TABLE[P.P_TIME_TO_MAX_FLEXION_PCT][4] // 10 ** 8
+    f["timeout_x"] = _num(d[P.P_KNEE_LOCK_TIMEOUT_MS] / 200)
+    rows = ["| state | kind | Kp default (N·m/deg) | Kd default (N·m·s/deg) |", "|---|---|---:|---:|"]
+    for s, state in enumerate(P.GAIN_STATES):
+        kp = P.TABLE[P.KP_PID[2 * s]]
+        kd = P.KD_PID[2 * s]
+        rows.append("| %s | %s | %s | %s |" % (
+            state, "active (PD)" if s in P.ACTIVE_STATES else "static (P)",
+            _fmt(kp[0], kp[6]), _fmt(kd, P.TABLE[kd][6]) if kd >= 0 else "—"))
+    f["gain_table"] = "\n".join(rows) + "\n"
+    return f
+
+
+def _num(x):
+    s = "%.3f" % x
+    return s.rstrip("0").rstrip(".") if "." in s else s
+
+
 def render():
-    out = [INTRO.format(n=P.N_PARAMS), TABLE_HEAD]
+    out = [INTRO.format(n=P.N_PARAMS, table_id=P.TABLE_ID), TABLE_HEAD]
     for row in P.TABLE:
         pid, name, unit, scale, lo, hi, default, meaning = row
         lo_s = _fmt(pid, lo)
@@ -234,10 +281,7 @@ def render():
             pid, name, unit.replace("*", "·"), scale, lo_s, _fmt(pid, hi), _fmt(pid, default),
             meaning.replace("|", "/")))
     out.append("\n")
-    out.append(NOTES.format(kp_max=P.KP_MAX_STORED, kd_max=P.KD_MAX_STORED,
-                            ser_len=P.SERIALIZED_LEN, version=P.FORMAT_VERSION,
-                            slot_blocks=P.SLOT_BLOCKS, rec_len=P.SLOT_RECORD_LEN,
-                            slot_bytes=P.SLOT_BYTES))
+    out.append(NOTES.format(**_facts()))
     return "".join(out)
 
 

@@ -160,3 +160,20 @@ def test_a_resent_write_gets_the_cached_reply_and_is_applied_once(app):
     assert t == C.NAK and C.parse_nak(nak)[2] == [(C.PID_FRAME, C.R_REPLAY)]
     pseq, values = app.values(seq=150)
     assert pseq == (pseq0 + 2) & 0xFFFF and values[1] == 35000
+
+
+def test_info_table_id_is_the_one_the_icd_defines_from_the_parameter_page(app):
+    # docs/protocol.md s.4.4: CRC-32 of "<pid> <name> <unit> <scale>" rows joined by ';',
+    # computed here from docs/parameters.md's table (units with '*' for the page's '·')
+    import binascii
+    import pathlib
+    import re
+    doc = (pathlib.Path(__file__).resolve().parents[2] / "docs" / "parameters.md").read_text(
+        encoding="utf-8")
+    rows = re.findall(r"^\| (\d+) \| `(\w+)` \| ([^|]+) \| (\d+) \|", doc, re.M)
+    text = ";".join("%s %s %s %s" % (p, n, u.strip().replace("·", "*"), s) for p, n, u, s in rows)
+    t, _s, info = app.one(C.wire(C.GET_INFO, 1))
+    assert t == C.INFO
+    n_params, table_id = struct.unpack_from("<BI", info, 1)
+    assert n_params == len(rows)
+    assert table_id == binascii.crc32(text.encode("ascii")) & 0xFFFFFFFF
