@@ -40,7 +40,9 @@ class LockstepPort:
         self._wait_until = None               # ms; set while the client sleeps in read()
         self._client_go = threading.Event()
         self._bench_go = threading.Event()
+        self._thread = None
         self.closed = False
+        self.lost = False                     # the client thread vanished (a fork): see pump
 
     # ---- client thread
     def read(self, size=1):
@@ -80,9 +82,18 @@ class LockstepPort:
             self._run_client()
 
     def _run_client(self):
+        t = self._thread
+        if t is None or not t.is_alive():
+            # no client thread in this process: the bench was forked mid-push (the campaign's
+            # shared prefixes), and threads do not survive a fork - the push is lost here
+            self.lost = True
+            return
         self._bench_go.clear()
         self._client_go.set()
-        self._bench_go.wait()
+        while not self._bench_go.wait(1.0):
+            if not t.is_alive():
+                self.lost = True
+                return
 
     def start(self, fn):
         """Run fn() in the client thread until it first sleeps in read() or ends."""
@@ -94,6 +105,7 @@ class LockstepPort:
                 self._bench_go.set()
         self._bench_go.clear()
         t = threading.Thread(target=body, name="bench-app-client", daemon=True)
+        self._thread = t
         t.start()
         self._bench_go.wait()
         return t
@@ -192,6 +204,11 @@ class AppClient:
         """Bench tick listener."""
         if self.port is not None:
             self.port.pump()
+            if self.port.lost and self.busy is not None:
+                self.busy["answer"] = "unfinished"
+                self.busy["error"] = "the bench process was forked during the push"
+                self.busy = None
+                self.port.lost = False
         if self.busy is None and self.queue:
             self._next()
 
