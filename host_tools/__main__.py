@@ -6,6 +6,7 @@
     phoenix key generate|provision|id                 the device's authentication key
     phoenix fw build|inspect                          firmware .mpy bundle, ELF image budget
     phoenix preview ...                               gait preview (host_tools/preview.py)
+    phoenix gait optimize|reproduce                   optimal gaits per pilot (seed Ch. 5)
 
 Every subcommand has --help.  Bad usage or input: one line on stderr, exit status 2 (see
 host_tools/errors.py).  Heavy imports (numpy, matplotlib, pyserial, pyelftools) happen inside the
@@ -27,6 +28,7 @@ class Parser(argparse.ArgumentParser):
 
 def build_parser():
     from host_tools import fw, key_cmd, log_cmd, monitor, params_cmd
+    from host_tools.gaitopt import cli as gait_cli
 
     parser = Parser(prog="phoenix",
                     description="Host tools of the Phoenix hip exoskeleton: gait parameters, "
@@ -38,6 +40,7 @@ def build_parser():
     monitor.register(sub)
     fw.register(sub)
     key_cmd.register(sub)
+    gait_cli.register(sub)
     # The gait preview belongs to host_tools/preview.py (its own argument parser); registered
     # here so it is listed, dispatched in main() before argparse sees its arguments.
     sub.add_parser("preview", add_help=False, help="preview a gait before sending it "
