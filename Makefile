@@ -11,7 +11,7 @@ NODE ?= node
 MPY_WASM := $(NODE) tools/mpy_wasm.mjs
 ARGS ?=
 
-.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign fuzz clean
+.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign fuzz gait-optimize gait-reproduce clean
 
 setup: $(VENV)/.stamp $(WASM_DIR)/.stamp
 
@@ -64,6 +64,15 @@ campaign: setup
 # the running control loop; writes out/fuzz.json, exit status 1 on any violation.
 fuzz: setup
 	$(PY) -m hil_bench.fuzz --frames 1000000 $(ARGS)
+
+# Issue 15 (docs/optimal_gaits.md): optimise five pilots (5th-95th percentile) and compare the
+# optimised with the default sets on the dynamic plant; out/gait_optimize/{results.json,table.md}
+# (~15 min).  gait-reproduce: the seed's Chapter 5 runs and figures into out/gaitopt/ (~10 min).
+gait-optimize: setup
+	$(PY) -m host_tools.gaitopt.proof $(ARGS)
+
+gait-reproduce: setup
+	$(PY) -m host_tools gait reproduce $(ARGS)
 
 clean:
 	rm -rf $(VENV) .tools out dist bench/results.json

@@ -53,8 +53,10 @@ def ds1_discrete(inputs, n_steps=20, maxiter=60, torso_bound=40.0):
     L = PS.step_b(a)
     q0 = PS.ds1_start(m, L, TORSO)
     q1 = PS.ds1_end(m, L, TORSO, ANKLE)
+    # the end of phase 1 is the front ankle's flexion (Sec. 4.6: the front shank angle phi);
+    # the rest of the four-bar follows from the chain, so fixing more would be redundant
     tr = DZ.Transcription(m, "ds1", 0.3, n_steps, q0, q1, inputs, step=L,
-                          end_joints=[0, 1, 3, 4], input_bounds={"torso": (-torso_bound,
+                          end_joints=[4], input_bounds={"torso": (-torso_bound,
                                                                             torso_bound)})
     return tr, tr.solve(maxiter=maxiter)
 
