@@ -120,11 +120,13 @@ class Phase:
         n = len(self.ts)
         node_idx = [int(round(k * (n - 1) / (self.n_nodes - 1))) for k in range(self.n_nodes)]
         if self.heel is not None:
-            # closed chain at every node, velocity level at the end nodes
+            # closed chain at the interior nodes (the end nodes are the kinematics' postures,
+            # fixed), velocity level at the end nodes
             for k, (heel, _, v) in zip(node_idx, self._heel_at(x, node_idx)):
-                c += list(heel - np.asarray(self.heel))
                 if k in (0, n - 1):
                     c += list(v)
+                else:
+                    c += list(heel - np.asarray(self.heel))
         if self.impactless:
             heel, _, v = self._heel_at(x, [n - 1])[0]
             c += list(v)

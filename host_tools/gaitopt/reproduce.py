@@ -23,8 +23,8 @@ SEED_SS1_PEAK_NM = 52.87   # Sec. 5.1: "the optimization results in a peak torqu
 TORSO = math.radians(6.0)  # Sec. 4.6 torso angle
 ANKLE = math.radians(6.0)  # Sec. 4.6 front ankle flexion
 R = math.radians
-RANGES = {MD.ST_HIP: (R(-40), R(130)), MD.SW_HIP: (R(-40), R(130)), MD.SW_KNEE: (0.0, R(90)),
-          MD.TORSO: (R(-10), R(40))}
+# The seed lists no joint-range constraints for its Sec. 5.1 runs; none are imposed here (the
+# swing knee's hyperextension that results is reported, docs/optimal_gaits.md).
 
 
 def ss1(n_samples=61, maxiter=200):
@@ -32,7 +32,7 @@ def ss1(n_samples=61, maxiter=200):
     m = MD.heel_pivot(a)
     ph = PM.Phase(m, "ss1", 0.6, PS.ss1_start(m, TORSO), PS.ss1_end(m, TORSO),
                   ("st_hip", "sw_hip"), n_nodes=3, n_samples=n_samples, locked=(MD.ST_KNEE,),
-                  end_rest=(MD.SW_KNEE,), impactless=True, clearance=0.0, ranges=RANGES)
+                  end_rest=(MD.SW_KNEE,), impactless=True, clearance=0.0)
     return ph, ph.solve(maxiter=maxiter)
 
 
@@ -43,7 +43,7 @@ def ds2(n_samples=41, maxiter=200):
     q0 = PS.ds1_end(m, L, TORSO, ANKLE)
     q1 = PS.ds2_end(m, L, TORSO)
     ph = PM.Phase(m, "ds2", 0.1, q0, q1, ("st_hip", "sw_hip"), n_nodes=3, n_samples=n_samples,
-                  end_rest=(MD.SW_KNEE,), heel_pinned_at=(L, 0.0), ranges=RANGES)
+                  end_rest=(MD.SW_KNEE,), heel_pinned_at=(L, 0.0))
     return ph, ph.solve(maxiter=maxiter)
 
 
