@@ -203,3 +203,16 @@ def test_cli_optimised_file_is_accepted_by_the_device_table(tmp_path):
     assert rep["optimised"]["hip_rms_nm"] <= rep["start"]["hip_rms_nm"]
     assert all(x >= -1e-3 for x in rep["margins"].values() if isinstance(x, float))
     assert rep["optimised"]["hip_peak_nm"] <= C.HIP_PEAK_NM
+
+
+def test_single_stance_parametric_peak_is_the_seeds_within_10_percent():
+    """Sec. 5.1: 0.6 s, three nodes, hips only, Eq. 5.5 minimum norm, the 80.7 kg pilot:
+    'a peak torque of around 52.87 N m' (Figs. 5.2/5.3).  Tolerance 10 %."""
+    from host_tools.gaitopt import parametric as PM
+    from host_tools.gaitopt import reproduce as RP
+    _, r = RP.ss1(n_samples=61, maxiter=200)
+    assert r["success"], r["message"]
+    peak = max(PM.peaks(r).values())
+    assert peak == pytest.approx(RP.SEED_SS1_PEAK_NM, rel=0.10)
+    # the heel strike is impactless (the constraint) and the stance knee never moved
+    assert np.max(np.abs(r["q"][MD.ST_KNEE])) == 0.0
