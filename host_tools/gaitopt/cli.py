@@ -140,9 +140,7 @@ def cmd_optimize(args):
                                             else sol["message"])
         print("gait optimize: did not converge (%s, %d evaluations); no parameter file written; "
               "report %s" % (why, sol["iterations"], rpath), file=sys.stderr)
-        if os.path.exists(args.out):
-            pass  # an older file of the user's is left as it was
-        return EXIT_NOT_CONVERGED
+        return EXIT_NOT_CONVERGED  # an older file at --out is left as it was
     header = ["Optimised gait (host_tools gait optimize, docs/optimal_gaits.md)",
               "pilot %.3f m / %.1f kg; model hip RMS %.2f -> %.2f N m, peak %.1f -> %.1f N m"
               % (h, m, prob.baseline["hip_rms_nm"], o["hip_rms_nm"], prob.baseline["hip_peak_nm"],

@@ -106,9 +106,8 @@ def optimised_params(path):
     if problems:
         raise SystemExit("%s: %s" % (path, problems[0]))
     d = P.defaults()
-    return {P.TABLE[pid][1] if P.TABLE[pid][0] == pid else paramfile.name_of(pid):
-            P.to_value(pid, v) for pid, v in given.items() if v != d[pid]
-            or pid in (P.P_PILOT_HEIGHT_M, P.P_PILOT_MASS_KG)}
+    return {paramfile.name_of(pid): P.to_value(pid, v) for pid, v in given.items()
+            if v != d[pid] or pid in (P.P_PILOT_HEIGHT_M, P.P_PILOT_MASS_KG)}
 
 
 def verdict(d, o):
