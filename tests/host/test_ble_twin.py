@@ -22,7 +22,11 @@ class Handler:
         return self.pset.stage(merge_pairs(self.pset.values, pairs))
 
     def on_get_status(self):
-        return [5, 0, 2, 2, 0, self.pset.generation, 80, 1, 0, 0, 0, 0, 1, self.pset.generation]
+        g = self.pset.generation
+        st = dict([(f[0], 0) for f in P.STATUS_FIELDS])
+        st.update(state=5, knee_l=2, knee_r=2, param_seq=g, battery_pct=80, pilot_ok=1,
+                  uptime_s=1, param_saved_seq=g, running_seq=g)
+        return st
 
 
 class Bench:
