@@ -183,7 +183,8 @@ def register(sub):
     o.add_argument("--pilot-rms-max", type=float, default=None, metavar="NM",
                    help="bound on the pilot's RMS effort (default: the starting set's)")
     o.add_argument("--max-iter", type=int, default=300, metavar="N",
-                   help="cap on the solver's cost evaluations (default 300)")
+                   help="cap on the solver's cost evaluations (default 300; COBYLA uses at least "
+                   "one per parameter + 2)")
     o.add_argument("--out", required=True, metavar="FILE.toml", help="parameter file to write")
     o.add_argument("--report", metavar="FILE.json", help="report (default FILE.report.json)")
     o.add_argument("--quiet", action="store_true", help="no progress output")

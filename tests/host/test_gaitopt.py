@@ -187,7 +187,8 @@ def test_cli_not_converged_writes_no_parameter_file(tmp_path):
     assert "did not converge" in p.stderr
     assert not out.exists()
     rep = json.loads((tmp_path / "p.report.json").read_text())
-    assert rep["converged"] is False and rep["solver"]["evaluations"] <= 3
+    # COBYLA spends n + 2 evaluations on its first simplex whatever the cap
+    assert rep["converged"] is False and rep["solver"]["evaluations"] <= len(C.DECISION) + 2
 
 
 def test_cli_optimised_file_is_accepted_by_the_device_table(tmp_path):
