@@ -92,6 +92,7 @@ class _Pusher:
         self.fault_at = None
         self.seq0 = None
         self.replies = []
+        self.rec = None             # the bench client's record of the push (hil_bench/app_client)
 
     def __call__(self, b):
         from firmware.control import fsm as F
@@ -121,17 +122,11 @@ class _Pusher:
             self.commit = (round(b.t, 3), name)
 
     def _send(self, b):
-        from firmware import params as P
-        from firmware import protocol as PR
-
+        # through the bench's tablet, host_tools' own Link (docs/bench.md s.9): the device
+        # applies the set at the last chunk, about six round trips after the push fires
         kind = self.case["kind"]
         settings = INVALID_SET if kind == "invalid" else VALID_SET
-        if kind == "unsigned":
-            pairs = [(P.by_name(k), P.from_value(P.by_name(k), v)) for k, v in settings.items()]
-            for i, body in enumerate(PR.set_params_chunks(pairs)):
-                b.ble_twin.app_write(PR.encode_frame(PR.T_SET_PARAMS, 200 + i, body))
-        else:
-            b.app_push(settings)
+        self.rec = b.app_push(settings, sign=kind != "unsigned")
 
 
 def run_case(case, opts):
@@ -160,6 +155,8 @@ def run_case(case, opts):
         "commit_at_s": pusher.commit[0] if pusher.commit else None,
         "commit_in": pusher.commit[1] if pusher.commit else None,
         "fault_at_s": pusher.fault_at,
+        "answer": pusher.rec["answer"] if pusher.rec else None,
+        "answered_at_s": pusher.rec["answered_at_s"] if pusher.rec else None,
         "fall": bool(g["falls"]), "fall_detail": g["fall"],
         "loaded_knee_unlocks": g["loaded_knee_unlocks"],
         "steps": g["steps"], "states_visited": len(rep["fsm"]["visited"]),
@@ -177,15 +174,20 @@ def run_case(case, opts):
     if res["loaded_knee_unlocks"] and opts["plant"] == "dynamic":
         # (the ideal plant has no leg loads: its knee metric counts every unlock)
         problems.append("%d loaded-knee unlock(s)" % res["loaded_knee_unlocks"])
+    want = "ACK" if case["kind"] == "valid" else "NAK"
+    if pusher.rec is not None and pusher.rec["answer"] != want:
+        problems.append("the client saw %s, not %s" % (pusher.rec["answer"], want))
     if case["kind"] == "valid":
+        # the device holds the set from its ACK of the last chunk on (the client's answer time)
+        t_applied = res["answered_at_s"] if res["answered_at_s"] is not None else pusher.fired_at
         if pusher.commit is None:
             problems.append("the accepted set never ran")
         elif pusher.commit[1] not in allowed:
             problems.append("the set started in %s, not a commit point (%s)"
                             % (pusher.commit[1], ", ".join(sorted(allowed))))
-        elif case["state"] in allowed and pusher.commit[0] - pusher.fired_at > 0.05:
-            problems.append("pushed in commit point %s but ran only %.3f s later"
-                            % (case["state"], pusher.commit[0] - pusher.fired_at))
+        elif case["state"] in allowed and pusher.commit[0] - t_applied > 0.05:
+            problems.append("pushed in commit point %s but ran only %.3f s after its ACK"
+                            % (case["state"], pusher.commit[0] - t_applied))
     elif pusher.commit is not None:
         problems.append("a refused (%s) push changed the running set" % case["kind"])
     res["allowed_commit_states"] = sorted(allowed)
