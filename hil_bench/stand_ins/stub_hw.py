@@ -1,4 +1,4 @@
-# The real drivers + firmware/hw.py DriverHw on the byte-level chip stubs of tests/firmware/.
+# The real drivers + firmware/hw.py DriverHw on the byte-level chip stubs of hil_bench/stand_ins/chips/.
 #
 # MicroPython-compatible (all three runtimes).  What `make alloc-check`, the drivers-stack session
 # test and `make bench` run when they want "the firmware as it runs on a board, minus the board":
@@ -38,12 +38,12 @@ from firmware.drivers import ble as BLE
 from firmware.drivers import feedback as FB
 from firmware.hw import DriverHw
 from hil_bench.stand_ins.scripted_pilot import ScriptedPilot, ScriptedRun, DEFAULT_SESSION
-from tests.firmware.fakebus import FakePin, FakeSPI
-from tests.firmware.stub_as5048a import StubAS5048A
-from tests.firmware.stub_mpu9250 import StubMPU9250, IMAGE_SIZE
-from tests.firmware.stub_tmc5130 import StubTMC5130, RAMP_STAT
-from tests.firmware.stub_cia402 import FakeCAN, StubDrive
-from tests.firmware.ramdisk import RamBlockDev
+from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
+from hil_bench.stand_ins.chips.stub_as5048a import StubAS5048A
+from hil_bench.stand_ins.chips.stub_mpu9250 import StubMPU9250, IMAGE_SIZE
+from hil_bench.stand_ins.chips.stub_tmc5130 import StubTMC5130, RAMP_STAT
+from hil_bench.stand_ins.chips.stub_cia402 import FakeCAN, StubDrive
+from hil_bench.stand_ins.chips.ramdisk import RamBlockDev
 
 _LAG_SHIFT = 3            # as loopback_hw: ~8 ms time constant
 _VEL_LIM = 2000000        # mdeg/s clamp of the plant rate (keeps units * 256 below 2**30)

@@ -2,8 +2,8 @@
 # (shared/reference/as5048a.md §10).  Runs under CPython, MicroPython unix and WebAssembly.
 from firmware.compat import heap_lock, heap_unlock
 from firmware.drivers import as5048a as A
-from fakebus import FakePin, FakeSPI
-from stub_as5048a import StubAS5048A, LINE_HIGH, LINE_LOW, LINE_OK
+from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
+from hil_bench.stand_ins.chips.stub_as5048a import StubAS5048A, LINE_HIGH, LINE_LOW, LINE_OK
 
 
 def make(angle=1000, diag_period=A.DIAG_PERIOD):

@@ -10,7 +10,7 @@ from firmware import params
 from firmware import protocol as P
 from firmware.drivers.ble import BleLink, merge_pairs
 
-from ramdisk import RamBlockDev
+from hil_bench.stand_ins.chips.ramdisk import RamBlockDev
 
 
 def _h(s):
@@ -220,7 +220,7 @@ def test_counter_near_the_top():
 
 
 # ------------------------------------------------------------------ the BLE gate
-from fakebus import FakeUart  # noqa: E402  (shared with the other link tests)
+from hil_bench.stand_ins.chips.fakebus import FakeUart  # noqa: E402  (shared with the other link tests)
 
 
 from fake_link import Handler  # noqa: E402  (shared with the other link tests)

@@ -16,7 +16,7 @@ def _h(s):
     return bytes([int(x, 16) for x in s.split()])
 
 
-from fakebus import FakeUart  # noqa: E402  (shared with the other link tests)
+from hil_bench.stand_ins.chips.fakebus import FakeUart  # noqa: E402  (shared with the other link tests)
 
 
 from fake_link import Handler  # noqa: E402  (shared with the other link tests)

@@ -4,7 +4,7 @@
 # tests/host/test_cia402_twin.py.
 from firmware.compat import heap_lock, heap_unlock, IS_MICROPYTHON
 from firmware.drivers import can_drive as C
-from stub_cia402 import FakeCAN, StubDrive
+from hil_bench.stand_ins.chips.stub_cia402 import FakeCAN, StubDrive
 
 
 def rig(nodes=(5, 6), **kw):

@@ -5,8 +5,8 @@ import struct
 
 from firmware.compat import heap_lock, heap_unlock
 from firmware.drivers import mpu9250 as M
-from fakebus import FakePin, FakeSPI
-from stub_mpu9250 import StubMPU9250
+from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
+from hil_bench.stand_ins.chips.stub_mpu9250 import StubMPU9250
 
 # FS §5 worked 28-byte packet: trunk pitched +20 deg, chip axes = body axes.
 WORKED = bytes([0x3f, 0x07, 0x17, 0x19, 0, 0, 0, 0, 0x0b, 0x1d, 0x0d, 0x3f, 0, 0, 0, 0,

@@ -5,7 +5,7 @@ import struct
 from array import array
 
 from firmware import params as P
-from ramdisk import RamBlockDev
+from hil_bench.stand_ins.chips.ramdisk import RamBlockDev
 
 # seed Table 4.2, typed from the dissertation: (name, minimum, maximum, unit)
 SEED_TABLE_4_2 = (

@@ -8,7 +8,7 @@ import binascii
 
 from firmware.compat import heap_lock, heap_unlock, mem_alloc
 from firmware.drivers import sdlog as S
-from ramdisk import RamBlockDev
+from hil_bench.stand_ins.chips.ramdisk import RamBlockDev
 
 
 def _rec(i):

@@ -3,8 +3,8 @@
 # WebAssembly.  Timing of a real lock against the ramp-integrating twin: tests/host/.
 from firmware.compat import heap_lock, heap_unlock
 from firmware.drivers import stepper as S
-from fakebus import FakePin, FakeSPI
-from stub_tmc5130 import StubTMC5130
+from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
+from hil_bench.stand_ins.chips.stub_tmc5130 import StubTMC5130
 
 
 def make(**kw):

@@ -12,7 +12,7 @@ from firmware.drivers import mpu9250 as IMU
 from firmware.drivers import stepper as STP
 from firmware.drivers import can_drive as CAN
 from hil_bench.stand_ins import stub_hw as SH
-from tests.firmware.fakebus import FakePin, FakeSPI
+from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
 
 
 def test_encoder_counts_follow_the_joint_angle():

@@ -25,7 +25,7 @@ from host_tools import log_cmd
 from host_tools.__main__ import main
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "firmware"))
-import ramdisk  # noqa: E402
+from hil_bench.stand_ins.chips import ramdisk  # noqa: E402
 
 # (state, duration ms, swing leg)
 SEQUENCE = [

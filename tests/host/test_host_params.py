@@ -34,7 +34,7 @@ from hil_bench.buses import UARTPair
 from hil_bench.devices.ble_module import BleModuleTwin
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "firmware"))
-import ramdisk  # noqa: E402
+from hil_bench.stand_ins.chips import ramdisk  # noqa: E402
 
 
 class ParamHandler:

@@ -18,7 +18,7 @@ from firmware import params as P
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests" / "firmware"))
-import ramdisk  # noqa: E402
+from hil_bench.stand_ins.chips import ramdisk  # noqa: E402
 import test_params as fw  # noqa: E402  (shares torn_write_case / check_torn)
 
 SEED = ROOT.parent / "shared" / "seed" / "000_5fca53335b88f01c.txt"

@@ -86,7 +86,7 @@ class StubMPU9250:
     def fifo_level(self):
         return self._n
 
-    # --- SPI device contract (tests/firmware/fakebus.py) ---------------------------------------
+    # --- SPI device contract (hil_bench/stand_ins/chips/fakebus.py) ---------------------------------------
     def on_select(self):
         self._first = 1
         self._wrapped = 0

@@ -1,0 +1,79 @@
+"""The ROMFS image a guest boots with: the firmware as a board receives it (docs/deploy.md s.5).
+
+Every module is compiled on the host by the mpy-cross of the pinned MicroPython source, with the
+board's -march (as `phoenix fw build --arch` does), and packed with mpremote's ROMFS builder.
+The guest mounts the image on /rom and imports the .mpy files in place: their bytecode is
+executed from the image (ROM), it is not copied into the heap, and nothing is compiled from
+source on the device (the viper kernels excepted: firmware/kernels.py compiles them at import,
+by design, on every board).
+
+Contents: firmware/ (the product), hil_bench/stand_ins/ (the scripted pilot, loopback hardware
+and the chip stubs: the stub stack of `make bench` / `make alloc-check`) and the guest-side
+scripts of tests/firmware/ (perf_tick, alloc_check, session_digest, mcu_*).
+"""
+import hashlib
+import pathlib
+import shutil
+import subprocess
+
+from hil_bench.mcu import toolchain as T
+
+# (directory relative to the checkout, recurse, file filter)
+CONTENTS = (
+    ("firmware", True, None),
+    ("hil_bench", False, ("__init__.py",)),
+    ("hil_bench/stand_ins", True, None),
+    ("tests/firmware", False, ("perf_tick.py", "alloc_check.py", "session_digest.py",
+                               "tick_digest.py")),
+)
+
+
+def sources(root=T.ROOT):
+    out = []
+    for rel, recurse, only in CONTENTS:
+        d = root / rel
+        files = d.rglob("*.py") if recurse else d.glob("*.py")
+        for p in sorted(files):
+            if "__pycache__" in p.parts:
+                continue
+            if only is not None and p.name not in only:
+                continue
+            out.append(p.relative_to(root))
+    return sorted(out)
+
+
+def build(board, root=T.ROOT):
+    """Path of the ROMFS image for a board definition (rebuilt when a source changed)."""
+    from mpremote.romfs import make_romfs   # pinned in requirements.txt
+
+    exe = T.mpy_cross()
+    files = sources(root)
+    h = hashlib.sha256(T.MARCH[board].encode() + str(exe).encode())
+    for rel in files:
+        h.update(rel.as_posix().encode() + b"\0" + (root / rel).read_bytes())
+    key = h.hexdigest()
+    img = T.CACHE / ("romfs-" + board + ".img")
+    stamp = img.with_suffix(".key")
+    if img.exists() and stamp.exists() and stamp.read_text() == key:
+        return img
+    stage = T.CACHE / ("romfs-" + board)
+    shutil.rmtree(stage, ignore_errors=True)
+    for rel in files:
+        target = stage / rel.with_suffix(".mpy")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        r = subprocess.run([str(exe), "-march=" + T.MARCH[board], "-s", rel.as_posix(),
+                            "-o", str(target), str(root / rel)], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError("mpy-cross %s: %s" % (rel, (r.stderr or r.stdout).strip()))
+    data = _quiet(make_romfs, str(stage), mpy_cross=False)
+    img.write_bytes(data)
+    stamp.write_text(key)
+    return img
+
+
+def _quiet(fn, *a, **kw):
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        return fn(*a, **kw)
