@@ -12,6 +12,7 @@ and the chip stubs: the stub stack of `make bench` / `make alloc-check`) and the
 scripts of tests/firmware/ (perf_tick, alloc_check, session_digest, mcu_*).
 """
 import hashlib
+import os
 import pathlib
 import shutil
 import subprocess
@@ -24,7 +25,7 @@ CONTENTS = (
     ("hil_bench", False, ("__init__.py",)),
     ("hil_bench/stand_ins", True, None),
     ("tests/firmware", False, ("perf_tick.py", "alloc_check.py", "session_digest.py",
-                               "tick_digest.py")),
+                               "tick_digest.py", "heap_session.py")),
 )
 
 
@@ -56,7 +57,7 @@ def build(board, root=T.ROOT):
     stamp = img.with_suffix(".key")
     if img.exists() and stamp.exists() and stamp.read_text() == key:
         return img
-    stage = T.CACHE / ("romfs-" + board)
+    stage = T.CACHE / ("romfs-%s.%d" % (board, os.getpid()))   # concurrent builders: own dirs
     shutil.rmtree(stage, ignore_errors=True)
     for rel in files:
         target = stage / rel.with_suffix(".mpy")
@@ -66,7 +67,10 @@ def build(board, root=T.ROOT):
         if r.returncode != 0:
             raise RuntimeError("mpy-cross %s: %s" % (rel, (r.stderr or r.stdout).strip()))
     data = _quiet(make_romfs, str(stage), mpy_cross=False)
-    img.write_bytes(data)
+    shutil.rmtree(stage, ignore_errors=True)
+    tmp = img.with_suffix(".%d" % os.getpid())
+    tmp.write_bytes(data)
+    os.replace(tmp, img)            # atomic: a guest starting now sees the old or the new image
     stamp.write_text(key)
     return img
 

@@ -372,7 +372,7 @@ class StubSession(ScriptedRun):
     One step() = devices (1 ms) -> pilot -> Loop.tick() -> plant -> Loop.background()."""
 
     def __init__(self, values=None, session=DEFAULT_SESSION, ticks_us=None, max_boot_ticks=3000,
-                 boot=True):
+                 boot=True, start=True):
         values = values if values is not None else P.defaults()
         seated = values[P.P_SEATED_ANGLE_DEG] * 1000 // P.TABLE[P.P_SEATED_ANGLE_DEG][3]
         self.board = StubBoard(seated)
@@ -380,7 +380,8 @@ class StubSession(ScriptedRun):
         self.loop = Loop(self.hw, values)
         self.hw.attach(self.loop)
         self.pilot = ScriptedPilot(session)
-        self.problems = self.hw.start(dmp_image=self.board.dmp_image)
+        # start=False: the caller runs self.start() itself (to time or measure it)
+        self.problems = self.start() if start else []
         self.piloting = 0
         self.visited = 0
         self.ticks = 0
@@ -389,6 +390,11 @@ class StubSession(ScriptedRun):
         self._hb_ms = 0
         if boot:
             self.bring_up(max_boot_ticks)
+
+    def start(self):
+        """DriverHw.start(): encoder diagnostics, IMU init with the DMP upload, homing started."""
+        self.problems = self.hw.start(dmp_image=self.board.dmp_image)
+        return self.problems
 
     def bring_up(self, max_ticks):
         """Tick and run background until the stack is ready for the pilot, then hand over to

@@ -99,8 +99,7 @@ def main(argv):
             s, n, boot, alloc, marks, h = run_loopback(n_ticks)
         else:
             s, n, boot, alloc, marks, h = run_drivers(n_ticks)
-    except MemoryError as e:
-        heap_unlock()
+    except MemoryError as e:    # (the finally clauses have unlocked the heap already)
         print("digest stack=%s alloc_bytes=FAIL (allocation inside the tick)" % stack)
         sys.print_exception(e) if hasattr(sys, "print_exception") else None
         return 1

@@ -1,0 +1,178 @@
+# The whole default session on the drivers stack in a board-sized heap (`make mcu-bench`, the
+# PHOENIX_PYBV11 board: the 97 KiB a PYBv1.1 leaves for the GC heap), bring-up included:
+#
+#   micropython tests/firmware/heap_session.py      -> one line "HEAP {json}"
+#
+# Records, with scalars only (a per-call sample array would not fit in 97 KiB):
+#   heap use after the imports (module objects; the bytecode itself stays in ROMFS), after the
+#   stub board (the stand-ins: not on a real board), after the firmware objects (drivers,
+#   DriverHw, Loop), the live high-water (after a collection every 1024 ticks, in background
+#   time), the lowest free heap seen at any sample and at the end;
+#   bring-up: DriverHw.start() and the boot ticks until the stack is up, in us of the guest
+#   clock (x1000 = instructions under qemu -icount shift=0), worst boot background() call;
+#   the session: worst background() call and where, worst Loop.tick(), ticks, states visited.
+# A MemoryError anywhere is reported as "fits": false with the phase it happened in.
+import sys
+import gc
+
+if "." not in sys.path:
+    sys.path.insert(0, ".")
+try:
+    import json
+except ImportError:  # pragma: no cover
+    import ujson as json
+
+from firmware.compat import ticks_us, ticks_diff, heap_lock, heap_unlock, IS_MICROPYTHON
+
+MAX_TICKS = 120000
+MIN_TICKS = 20000
+
+
+def used():
+    return gc.mem_alloc() if IS_MICROPYTHON else 0
+
+
+def free():
+    return gc.mem_free() if IS_MICROPYTHON else 0
+
+
+def main():
+    gc.collect()
+    out = {"heap_total_bytes": used() + free(), "heap_free_at_start_bytes": free()}
+    phase = "firmware imports"
+    locked = 0
+    try:
+        base = used()
+        # what main.py / board.py import: the firmware's own RAM (module dicts, function and
+        # class objects, tables); with .mpy in ROMFS the bytecode itself is not in the heap
+        import firmware.hw
+        import firmware.control.loop
+        import firmware.auth
+        import firmware.drivers.as5048a
+        import firmware.drivers.mpu9250
+        import firmware.drivers.stepper
+        import firmware.drivers.can_drive
+        import firmware.drivers.sdlog
+        import firmware.drivers.ble
+        import firmware.drivers.feedback
+        import firmware.drivers.battery
+        gc.collect()
+        out["firmware_imports_bytes"] = used() - base
+        phase = "stand-in imports"
+        base = used()
+        from hil_bench.stand_ins import stub_hw as SH
+        gc.collect()
+        out["stand_in_imports_bytes"] = used() - base
+        out["after_imports_bytes"] = used()
+        phase = "stub board"
+        board = SH.StubBoard(0)        # measured alone, then dropped: the session builds its own
+        gc.collect()
+        out["stub_board_bytes"] = used() - out["after_imports_bytes"]
+        board = None
+        gc.collect()
+        phase = "session objects"
+        a0 = used()
+        s = SH.StubSession(boot=False, start=False)
+        loop = s.loop
+        gc.collect()
+        out["session_objects_bytes"] = used() - a0
+        out["firmware_objects_bytes"] = out["session_objects_bytes"] - out["stub_board_bytes"]
+        phase = "bring-up"
+        t0 = ticks_us()
+        problems = s.start()
+        out["start_us"] = ticks_diff(ticks_us(), t0)
+        out["start_problems"] = len(problems)
+        gc.collect()
+        live_peak = used()
+        out["after_bring_up_start_bytes"] = live_peak
+        min_free = free()
+        n = 0
+        worst_tick = 0
+        worst_bg = 0
+        t_boot = ticks_us()
+        while n < 5000 and not s.is_up():
+            s.pre_tick()
+            t0 = ticks_us()
+            loop.tick()
+            d = ticks_diff(ticks_us(), t0)
+            if d > worst_tick:
+                worst_tick = d
+            s.post_tick()
+            t0 = ticks_us()
+            loop.background()
+            d = ticks_diff(ticks_us(), t0)
+            if d > worst_bg:
+                worst_bg = d
+            n += 1
+        out["boot_ticks"] = n
+        out["boot_us"] = ticks_diff(ticks_us(), t_boot)
+        out["worst_boot_background_us"] = worst_bg
+        out["worst_boot_tick_us"] = worst_tick
+        out["up"] = s.is_up()
+        s.start_pilot(n)
+        phase = "session"
+        pilot = s.pilot
+        n = 0
+        worst_tick = 0
+        worst_bg = 0
+        worst_bg_at = 0
+        while n < MAX_TICKS and not (pilot.done and n >= MIN_TICKS):
+            s.pre_tick()
+            heap_lock()
+            locked = 1
+            t0 = ticks_us()
+            loop.tick()
+            d = ticks_diff(ticks_us(), t0)
+            heap_unlock()
+            locked = 0
+            if d > worst_tick:
+                worst_tick = d
+            s.post_tick()
+            t0 = ticks_us()
+            loop.background()
+            d = ticks_diff(ticks_us(), t0)
+            if d > worst_bg:
+                worst_bg = d
+                worst_bg_at = n
+            n += 1
+            if (n & 63) == 0:
+                f = free()
+                if f < min_free:
+                    min_free = f
+            if (n & 1023) == 0:
+                gc.collect()
+                u = used()
+                if u > live_peak:
+                    live_peak = u
+        gc.collect()
+        out["session_ticks"] = n
+        out["all_states_visited"] = s.all_states_visited()
+        out["steps"] = loop.fsm.steps
+        out["worst_background_us"] = worst_bg
+        out["worst_background_at_session_tick"] = worst_bg_at
+        out["worst_tick_us"] = worst_tick
+        out["heap_live_peak_bytes"] = live_peak
+        out["heap_min_free_bytes"] = min_free
+        out["heap_live_after_session_bytes"] = used()
+        out["heap_free_after_session_bytes"] = free()
+        # the firmware's own high-water: its imports and objects plus what the session adds
+        # on top of the state after bring-up started (the stand-ins do not grow)
+        out["firmware_high_water_bytes"] = (out["firmware_imports_bytes"]
+                                            + out["firmware_objects_bytes"]
+                                            + live_peak - out["after_bring_up_start_bytes"])
+        out["fits"] = True
+    except MemoryError:
+        if locked:
+            heap_unlock()   # (an unmatched heap_unlock() would lock the heap: depth -1)
+        # drop everything of the session so the report itself can be allocated
+        s = loop = board = SH = None
+        for k in list(sys.modules):
+            if k.startswith("firmware") or k.startswith("hil_bench"):
+                del sys.modules[k]
+        gc.collect()
+        out["fits"] = False
+        out["memory_error_in"] = phase
+    print("HEAP " + json.dumps(out))
+
+
+main()
