@@ -11,7 +11,8 @@ NODE ?= node
 MPY_WASM := $(NODE) tools/mpy_wasm.mjs
 ARGS ?=
 
-.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign fuzz clean
+.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign fuzz clean \
+	mcu-setup mcu-bench
 
 setup: $(VENV)/.stamp $(WASM_DIR)/.stamp
 
@@ -54,6 +55,16 @@ alloc-check: setup
 
 bench: setup
 	$(PY) -m hil_bench.perf
+
+# The emulated Cortex-M (docs/performance.md s.2): Debian's qemu-system-arm + arm-none-eabi-gcc
+# (apt-get when root), the pinned MicroPython source (MICROPY_SRC=DIR, else the vendored
+# tarball), mpy-cross and the board images, built once into .tools/mcu.  `make test` runs the
+# firmware there too (tests/host/test_three_runtimes.py); mcu-bench writes bench/mcu.json.
+mcu-setup: setup
+	$(PY) -m hil_bench.mcu setup
+
+mcu-bench: mcu-setup
+	$(PY) -m hil_bench.mcu bench $(ARGS)
 
 # Fault campaign (docs/safety.md): every fault x injection moment on the default walking
 # scenario, local processes (ARGS="--jobs 4", "--dask local", "--plant dynamic", ...)

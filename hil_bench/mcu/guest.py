@@ -30,11 +30,12 @@ def command(variant, romfs=None):
     return cmd
 
 
-def run(variant, code, timeout=600):
+def run(variant, code, timeout=600, image=None):
     """Boot a guest, execute `code` (a few lines: imports of .mpy modules from /rom) in the raw
-    REPL and return (stdout text, host seconds).  Raises GuestError on a guest exception."""
+    REPL and return (stdout text, host seconds).  Raises GuestError on a guest exception.
+    image: the ROMFS image (default: the firmware image of the variant's board)."""
     board = T.VARIANTS[variant][0]
-    img = I.build(board)
+    img = image or I.build(board)
     p = subprocess.Popen(command(variant, img), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE)
     t0 = time.time()

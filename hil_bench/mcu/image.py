@@ -44,29 +44,46 @@ def sources(root=T.ROOT):
 
 
 def build(board, root=T.ROOT):
-    """Path of the ROMFS image for a board definition (rebuilt when a source changed)."""
+    """Path of the firmware ROMFS image for a board definition (rebuilt when a source changed)."""
+    return _pack(board, "romfs-" + board, [(rel, (root / rel).read_bytes()) for rel in sources(root)])
+
+
+def build_calibration(board):
+    """The calibration image: upstream's perf_bench benchmarks as cal/*.mpy (hil_bench/mcu/calib)."""
+    from hil_bench.mcu import calib
+
+    files = [(pathlib.Path("cal") / (name + ".py"), text.encode())
+             for name, text in sorted(calib.sources().items())]
+    return _pack(board, "calib-" + board, files)
+
+
+def _pack(board, name, files):
+    """Compile (relative path, source bytes) pairs with the pinned mpy-cross for the board's
+    architecture and pack the .mpy files into .tools/mcu/NAME.img."""
     from mpremote.romfs import make_romfs   # pinned in requirements.txt
 
     exe = T.mpy_cross()
-    files = sources(root)
     h = hashlib.sha256(T.MARCH[board].encode() + str(exe).encode())
-    for rel in files:
-        h.update(rel.as_posix().encode() + b"\0" + (root / rel).read_bytes())
+    for rel, data in files:
+        h.update(rel.as_posix().encode() + b"\0" + data)
     key = h.hexdigest()
-    img = T.CACHE / ("romfs-" + board + ".img")
+    img = T.CACHE / (name + ".img")
     stamp = img.with_suffix(".key")
     if img.exists() and stamp.exists() and stamp.read_text() == key:
         return img
-    stage = T.CACHE / ("romfs-%s.%d" % (board, os.getpid()))   # concurrent builders: own dirs
+    stage = T.CACHE / ("%s.%d" % (name, os.getpid()))   # concurrent builders: own dirs
     shutil.rmtree(stage, ignore_errors=True)
-    for rel in files:
-        target = stage / rel.with_suffix(".mpy")
+    for rel, data in files:
+        source = stage / "src" / rel
+        source.parent.mkdir(parents=True, exist_ok=True)
+        source.write_bytes(data)
+        target = stage / "rom" / rel.with_suffix(".mpy")
         target.parent.mkdir(parents=True, exist_ok=True)
         r = subprocess.run([str(exe), "-march=" + T.MARCH[board], "-s", rel.as_posix(),
-                            "-o", str(target), str(root / rel)], capture_output=True, text=True)
+                            "-o", str(target), str(source)], capture_output=True, text=True)
         if r.returncode != 0:
             raise RuntimeError("mpy-cross %s: %s" % (rel, (r.stderr or r.stdout).strip()))
-    data = _quiet(make_romfs, str(stage), mpy_cross=False)
+    data = _quiet(make_romfs, str(stage / "rom"), mpy_cross=False)
     shutil.rmtree(stage, ignore_errors=True)
     tmp = img.with_suffix(".%d" % os.getpid())
     tmp.write_bytes(data)

@@ -86,7 +86,7 @@ def summary(values):
         return v[min(max(k, 0), n - 1)]
 
     return {"n": n, "p50": q(0.50), "p90": q(0.90), "p99": q(0.99), "max": v[-1],
-            "mean": sum(v) / n}
+            "mean": sum(v) / n, "pct": [q(k / 100) for k in range(1, 101)]}
 
 
 # ------------------------------------------------------------------ stub cost model
@@ -388,6 +388,7 @@ def _fw_summaries(raw, stub):
 def _scaled(sm, div=1000.0):
     for k in ("p50", "p90", "p99", "max", "mean"):
         sm[k] = sm[k] / div
+    sm["pct"] = [x / div for x in sm["pct"]]
     return sm
 
 

@@ -1,0 +1,58 @@
+"""python -m hil_bench.mcu setup|bench|run   (docs/performance.md s.2, docs/deploy.md s.5)
+
+  setup            install / build what the MCU targets need (idempotent; exit 2 with the
+                   one-line reason when it cannot be done here)
+  bench [...]      `make mcu-bench`: bench/mcu.json and a table
+  run VARIANT MOD [ARGS...]
+                   boot a guest (PYBV11, PYBV11-3M, H743, H743-3M), import the ROMFS module MOD
+                   (e.g. tests.firmware.tick_digest) with sys.argv = [MOD, ARGS...], print its
+                   output
+"""
+import sys
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__.strip())
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
+    from hil_bench.mcu import toolchain as T
+
+    if cmd == "setup":
+        try:
+            T.setup()
+        except T.Missing as e:
+            print("mcu: " + str(e), file=sys.stderr)
+            return 2
+        print("mcu: toolchain ready in %s" % T.CACHE)
+        return 0
+    if cmd == "bench":
+        from hil_bench.mcu import bench
+
+        return bench.main(rest)
+    if cmd == "run":
+        if len(rest) < 2 or rest[0] not in T.VARIANTS:
+            print("usage: python -m hil_bench.mcu run VARIANT MODULE [ARGS...]; VARIANT one of %s"
+                  % ", ".join(T.VARIANTS), file=sys.stderr)
+            return 2
+        from hil_bench.mcu import guest
+
+        try:
+            T.setup([rest[0]])
+            out, secs = guest.run_module(rest[0], rest[1], rest[2:], timeout=7200)
+        except T.Missing as e:
+            print("mcu: " + str(e), file=sys.stderr)
+            return 2
+        except guest.GuestError as e:
+            print(str(e), file=sys.stderr)
+            return 1
+        sys.stdout.write(out)
+        print("mcu: %.1f s host time" % secs, file=sys.stderr)
+        return 0
+    print("mcu: unknown command %r (setup, bench, run)" % cmd, file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
