@@ -58,6 +58,8 @@ def mcu():
     try:
         toolchain.setup(["PYBV11-3M"])
     except toolchain.Missing as e:
+        if os.environ.get("PHOENIX_REQUIRE_MCU"):   # .ci/run: these tests run on CI
+            pytest.fail(str(e))
         print("\n*** " + str(e) + " ***")
         pytest.skip(str(e))
     return toolchain
