@@ -22,7 +22,6 @@ inside an SPI call, frames delivered inside a CAN send) is not timed again.
 """
 
 from collections import deque
-from time import perf_counter_ns as _perf_ns
 
 
 class _Untimed:
@@ -52,11 +51,12 @@ def _peripheral(fn):
         if clock.depth:
             return fn(self, *args, **kwargs)
         clock.depth = 1
-        t0 = _perf_ns()
+        now = clock.now      # the scheduler's firmware clock: one clock for both (issue 12)
+        t0 = now()
         try:
             return fn(self, *args, **kwargs)
         finally:
-            clock.ns += _perf_ns() - t0
+            clock.ns += now() - t0
             clock.depth = 0
     call.__name__ = fn.__name__
     call.__doc__ = fn.__doc__

@@ -7,9 +7,17 @@ little before the deadline, then a short spin); the start jitter is measured.
 
 Either way each tick's *firmware* time is measured: the time of the firmware's tick() minus
 the time spent inside simulated devices during that tick (the buses add that up in
-`TwinClock`), and counted against the 1 ms budget.  In virtual time that is the CPU time of
-this thread (a shared machine preempting the bench is not the firmware's cost); in real time it
-is wall time, because there the deadline is the wall clock's.
+`TwinClock`), and counted against the 1 ms budget.  Both are read from ONE clock, the
+scheduler's (`TwinClock.now` is set to it when a run starts): in virtual time the CPU time of
+this thread (a shared machine preempting the bench is not the firmware's cost), in real time
+wall time, because there the deadline is the wall clock's.  (Subtracting wall-clock twin time
+from CPU time made the firmware share fall towards 0 on a loaded host: issue 12.)
+
+In virtual time the overruns are host CPU time of CPython running the firmware, which still
+varies with the host (caches, frequency, other tenants): reported (`deadline.overruns`, with
+`deadline.clock`), and a scenario's `max_overruns` is a warning there, not a verdict
+(hil_bench/run.py).  The firmware's deterministic cost is its instruction count on the
+emulated Cortex-M (`make mcu-bench`, docs/performance.md s.2).
 
 CPython's cyclic garbage collector is switched off during a run and called every
 GC_EVERY_TICKS ticks in the background slot: its pauses (tens of ms with MuJoCo and cantools
@@ -34,21 +42,22 @@ class TwinClock:
     speed); other code uses `with clock:`.  `depth` > 0 while the clock runs: nested entries
     count once."""
 
-    def __init__(self):
+    def __init__(self, now=time.perf_counter_ns):
         self.ns = 0
         self.depth = 0
         self._t0 = 0
+        self.now = now      # the clock (ns); Scheduler.run() sets it to its firmware clock
 
     def __enter__(self):
         if self.depth == 0:
-            self._t0 = time.perf_counter_ns()
+            self._t0 = self.now()
         self.depth += 1
         return self
 
     def __exit__(self, *exc):
         self.depth -= 1
         if self.depth == 0:
-            self.ns += time.perf_counter_ns() - self._t0
+            self.ns += self.now() - self._t0
         return False
 
 
@@ -172,6 +181,7 @@ class Scheduler:
         perf = time.perf_counter_ns
         fw_clock = perf if self.realtime else time.thread_time_ns
         clock = self.twin_clock
+        clock.now = fw_clock      # twin time in the firmware's clock: one clock
         split = self.split_ns
         gc_was = gc.isenabled()
         gc.disable()
@@ -234,7 +244,8 @@ class Scheduler:
             "sim_s": round(self.sim_s, 3),
             "wall_s": round(self.wall_s, 3),
             "realtime_factor": round(self.sim_s / self.wall_s, 2) if self.wall_s > 0 else 0.0,
-            "deadline": self.stats.summary(self.realtime),
+            "deadline": dict(self.stats.summary(self.realtime),
+                             clock="wall" if self.realtime else "thread_cpu"),
             "time_split_s": {k: round(v / 1e9, 3) for k, v in self.split_ns.items()},
         }
         if self.realtime:

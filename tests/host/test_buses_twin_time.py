@@ -23,31 +23,33 @@ def busy_cpu(s):
 
 
 class SlowChip:
-    """An SPI twin that takes `s` seconds in each hook and echoes MOSI inverted."""
+    """An SPI twin that takes `s` seconds in each hook (spent by `burn`) and echoes MOSI
+    inverted."""
 
-    def __init__(self, s=0.0):
+    def __init__(self, s=0.0, burn=busy_wall):
         self.s = s
+        self.burn = burn
         self.events = []
 
     def on_select(self):
         self.events.append("select")
-        busy_wall(self.s)
+        self.burn(self.s)
 
     def exchange(self, data):
         self.events.append(bytes(data))
-        busy_wall(self.s)
+        self.burn(self.s)
         return bytes(b ^ 0xFF for b in data)
 
     def on_deselect(self):
         self.events.append("deselect")
-        busy_wall(self.s)
+        self.burn(self.s)
 
 
-def wired(s=0.0, clock=None):
+def wired(s=0.0, clock=None, burn=busy_wall):
     clock = clock or TwinClock()
     spi = buses.SPI(1)
     spi.clock = clock
-    chips = [SlowChip(s), SlowChip(s)]
+    chips = [SlowChip(s, burn), SlowChip(s, burn)]
     pins = [buses.Pin("cs_a"), buses.Pin("cs_b")]
     for cs, chip in zip(pins, chips):
         spi.attach(cs, chip)
@@ -146,7 +148,7 @@ def test_can_send_is_twin_time_including_the_deliveries():
 def test_scheduler_firmware_time_excludes_twin_time_but_keeps_its_own():
     """A tick of 0.3 ms firmware CPU work plus 3 x 1.5 ms inside a twin: the scheduler's firmware
     time is the 0.3 ms (within the 1 ms budget), the twins' share is the rest."""
-    clock, spi, (a, _b), _ = wired(s=0.0015)
+    clock, spi, (a, _b), _ = wired(s=0.0015, burn=busy_cpu)   # twins burn CPU time
     rx = bytearray(2)
 
     def firmware_tick():
@@ -161,3 +163,25 @@ def test_scheduler_firmware_time_excludes_twin_time_but_keeps_its_own():
     assert sched.stats.overruns == 0, fw
     assert (fw >= 250).all(), fw                     # the firmware's own work still counts
     assert sched.split_ns["twins"] >= 5 * 4_500_000
+
+
+def test_firmware_time_does_not_depend_on_how_long_the_host_keeps_twins_waiting():
+    """Issue 12: twin time used to be wall time subtracted from the firmware's CPU time, so a
+    loaded host (a twin preempted, here: sleeping 3 x 2 ms of wall time without CPU) drove the
+    firmware share towards 0.  Both are CPU time of the bench thread now: the firmware's own
+    0.3 ms stays 0.3 ms however long the twins wait."""
+    clock, spi, (a, _b), _ = wired(s=0.002, burn=time.sleep)
+    rx = bytearray(2)
+
+    def firmware_tick():
+        busy_cpu(0.0003)
+        a.value(0)
+        spi.write_readinto(b"\x00\x00", rx)
+        a.value(1)
+
+    sched = Scheduler(firmware_tick, lambda dt: None, twin_clock=clock, capacity=16)
+    sched.run(5)
+    fw = sched.stats.fw_us[:5]
+    assert (fw >= 280).all(), fw                     # was ~0 with wall-clock twin time
+    assert (fw < 1000).all(), fw                     # the 6 ms of waiting is nobody's CPU time
+    assert sched.summary()["deadline"]["clock"] == "thread_cpu"
