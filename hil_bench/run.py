@@ -404,8 +404,50 @@ def build_report(sc, b, runner, m, image, plant, seed, realtime):
         "app": {"pushes": runner.pushes},
         "scenario_log": runner.log,
     }
-    rep["expectations"] = {"failed": check_expectations(sc, rep)}
+    rep["deadline"]["board"] = board_deadline()
+    rep["expectations"] = {"failed": check_expectations(sc, rep),
+                           "warnings": expectation_warnings(sc, rep)}
     return rep
+
+
+MCU_JSON = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        "bench", "mcu.json")
+
+
+def board_deadline(path=MCU_JSON):
+    """The deadline in board cycles, from the last Cortex-M measurement (`make mcu-bench`):
+    the firmware share of the drivers-stack tick per board, against the 1 ms period.  Measured
+    on the scripted session, not on this run: instructions are deterministic there, this run's
+    host CPU time is not.  None when bench/mcu.json does not exist."""
+    try:
+        with open(path) as f:
+            mcu = json.load(f)
+    except (OSError, ValueError):
+        return None
+    out = {"source": "%s (%s)" % (os.path.relpath(path), mcu.get("generated_at")), "boards": {}}
+    for key, e in mcu.get("estimates", {}).items():
+        if "firmware_us" in e:
+            out["boards"][key] = {"title": e["title"], "p99_us": e["firmware_us"]["p99"],
+                                  "max_us": e["firmware_us"]["max"],
+                                  "ticks_within_1ms": e["ticks_within_1ms"],
+                                  "met": e["firmware_us"]["p99"] <= 1000.0}
+    return out
+
+
+def expectation_warnings(sc, rep):
+    """Figures reported but not a verdict: in virtual time the deadline overruns are host CPU
+    time of CPython running the firmware (they change with the host's load)."""
+    e = sc.expect
+    w = []
+    d = rep["deadline"]
+    if "max_overruns" in e and not rep["realtime"] and d["overruns"] > int(e["max_overruns"]):
+        w.append("host CPU time over the %d us budget on %d ticks (virtual time: the host's "
+                 "figure, not a verdict; the firmware's deterministic cost is make mcu-bench's)"
+                 % (d["budget_us"], d["overruns"]))
+    if "board_deadline" in e and not (d.get("board") or {}).get("boards"):
+        w.append("board_deadline %s not checked: no bench/mcu.json (make mcu-bench)"
+                 % e["board_deadline"])
+    return w
 
 
 def detections(injected, fault_events):
@@ -445,8 +487,12 @@ def check_expectations(sc, rep):
         failed.append("steps %d < %d" % (rep["gait"]["steps"], int(e["min_steps"])))
     if e.get("no_falls") and rep["gait"]["falls"]:
         failed.append("fall: %s at t=%s s" % (rep["gait"]["fall"]["reason"], rep["gait"]["fall"]["t_s"]))
-    if "max_overruns" in e and rep["deadline"]["overruns"] > int(e["max_overruns"]):
+    if "max_overruns" in e and rep["realtime"] and rep["deadline"]["overruns"] > int(e["max_overruns"]):
         failed.append("deadline overruns %d > %d" % (rep["deadline"]["overruns"], int(e["max_overruns"])))
+    board = (rep["deadline"].get("board") or {}).get("boards", {}).get(e.get("board_deadline"))
+    if board is not None and not board["met"]:
+        failed.append("board deadline: %s p99 %.0f us > 1000 us (bench/mcu.json)"
+                      % (board["title"], board["p99_us"]))
     if "loaded_knee_unlocks" in e and rep["gait"]["loaded_knee_unlocks"] > int(e["loaded_knee_unlocks"]):
         failed.append("loaded knee unlocks %d" % rep["gait"]["loaded_knee_unlocks"])
     if "max_log_lost" in e and rep["log"]["lost"] > int(e["max_log_lost"]):
@@ -482,6 +528,12 @@ def summary_text(rep):
         "faults       injected %d, detected %d" % (len(rep["faults"]["injected"]), len(rep["faults"]["detected"])),
         "log          %d records on the SD image for %d ticks, %d lost" % (rep["log"]["records"], rep["ticks"], rep["log"]["lost"]),
     ]
+    bd = d.get("board")
+    if bd and bd["boards"]:
+        lines.append("board        firmware p99 per tick on a Cortex-M (%s): %s" % (bd["source"], "; ".join(
+            "%s %.0f us" % (k, v["p99_us"]) for k, v in bd["boards"].items())))
     failed = rep["expectations"]["failed"]
+    for w in rep["expectations"].get("warnings", []):
+        lines.append("warning      %s" % w)
     lines.append("expectations %s" % ("all met" if not failed else "FAILED: " + "; ".join(failed)))
     return "\n".join(lines)

@@ -28,8 +28,10 @@ pilot can perceive (the device's posture and cues), like a person would use the 
     states = "all"             # or a list of state names
     min_steps = 10
     no_falls = true
-    max_overruns = 0
+    max_overruns = 0           # --realtime: a verdict; virtual time: a warning (host CPU time)
     loaded_knee_unlocks = 0
+    board_deadline = "stm32f405_168"   # optional: p99 of the Cortex-M measurement (make
+                                       # mcu-bench, bench/mcu.json) within the 1 ms period
 """
 
 import tomllib
@@ -42,7 +44,7 @@ BUTTONS = {"forward": PR.BTN_FORWARD, "backward": PR.BTN_BACKWARD}
 STEP_KEYS = {"when", "after_ms", "at_s", "press", "release", "click", "min_steps", "push",
              "fault", "set", "call", "args", "note"}
 EXPECT_KEYS = {"states", "min_steps", "no_falls", "max_overruns", "loaded_knee_unlocks",
-               "max_log_lost", "faults_detected", "final_state"}
+               "max_log_lost", "faults_detected", "final_state", "board_deadline"}
 
 
 class ScenarioError(ValueError):
