@@ -152,8 +152,46 @@ def _cpu_model():
     return platform.machine()
 
 
-def mcu_estimate(p99_us, viper_us=0.0):
-    """Board tick estimate: the bytecode part of the unix p99 times the board's bytecode factor,
+MCU_JSON = os.path.join(ROOT, "bench", "mcu.json")
+
+
+def mcu_estimate(p99_us, viper_us=0.0, mcu_json=MCU_JSON):
+    """Board tick estimates.  Primary: the Cortex-M measurement of `make mcu-bench`
+    (bench/mcu.json: instructions per tick on the emulated M4/M7 x calibrated cycles per
+    instruction); the unix-port factors stay as a labelled cross-check."""
+    out = {"cross_check_unix_factors": unix_factor_estimate(p99_us, viper_us)}
+    try:
+        with open(mcu_json) as f:
+            mcu = json.load(f)
+    except (OSError, ValueError):
+        out["basis"] = ("no bench/mcu.json (run make mcu-bench): only the unix-port factor "
+                        "cross-check is available")
+        out["target"] = out["cross_check_unix_factors"]["target"]
+        return out
+    out["basis"] = ("make mcu-bench (%s, %s): instructions per tick on the emulated Cortex-M x "
+                    "cycles per instruction calibrated with upstream perf_bench against published "
+                    "board runs (docs/performance.md s.2)" % (os.path.relpath(mcu_json, ROOT),
+                                                              mcu.get("generated_at")))
+    for key, e in mcu.get("estimates", {}).items():
+        if "firmware_us" not in e:
+            continue
+        out[key] = {"title": e["title"], "cycles_per_instruction": e["cycles_per_instruction"],
+                    "tick_p50_us": e["firmware_us"]["p50"], "tick_p99_us": e["firmware_us"]["p99"],
+                    "tick_max_us": e["firmware_us"]["max"],
+                    "budget_share": e["firmware_budget_share"]["p99"],
+                    "ticks_within_1ms": e["ticks_within_1ms"]}
+    pyb = out.get("stm32f405_168")
+    if pyb:
+        out["target"] = {"board": "stm32f405_168", "tick_p99_us_max": TARGET_PYBV11_US,
+                         "met": pyb["tick_p99_us"] <= TARGET_PYBV11_US,
+                         "source": "bench/mcu.json"}
+    else:
+        out["target"] = out["cross_check_unix_factors"]["target"]
+    return out
+
+
+def unix_factor_estimate(p99_us, viper_us=0.0):
+    """Cross-check only: the bytecode part of the unix p99 times the board's bytecode factor,
     the time inside viper kernels (viper_us per tick, measured) times the viper factor."""
     byte_us = max(0.0, p99_us - viper_us)
     out = {"basis": "unix-port p99 of the drivers-stack firmware share (per-tick minimum over "
@@ -308,13 +346,20 @@ def table(results):
         lines.append("viper kernels: %.2f us per tick inside them (%s ns per call; calls per tick %s)"
                      % (k["viper_us_per_tick"], k["per_call_ns"],
                         {n: round(v, 2) for n, v in k["calls_per_tick"].items()}))
-    for board, e in results["mcu_estimate_us"].items():
+    est = results["mcu_estimate_us"]
+    lines.append("mcu_estimate basis: %s" % est["basis"])
+    for board, e in est.items():
+        if isinstance(e, dict) and "cycles_per_instruction" in e:
+            lines.append("mcu_estimate %-16s CPI %.2f  p99 %9.1f us  = %5.1f x the 1 ms budget"
+                         % (board, e["cycles_per_instruction"], e["tick_p99_us"], e["budget_share"]))
+    for board, e in est["cross_check_unix_factors"].items():
         if isinstance(e, dict) and "factor" in e:
-            lines.append("mcu_estimate %-26s x%-4d p99 %9.1f us  = %5.1f x the 1 ms budget"
+            lines.append("cross-check (unix-port factor) %-26s x%-4d p99 %9.1f us  = %5.1f x budget"
                          % (board, e["factor"], e["tick_p99_us"], e["budget_share"]))
-    t = results["mcu_estimate_us"]["target"]
-    lines.append("target PYBv1.1 p99 <= %d us (unix p99 <= %.2f us): %s"
-                 % (t["tick_p99_us_max"], t["unix_p99_us_needed"], "met" if t["met"] else "NOT met"))
+    t = est["target"]
+    lines.append("target PYBv1.1 p99 <= %d us (%s): %s"
+                 % (t["tick_p99_us_max"], t.get("source", "unix-port factor"),
+                    "met" if t["met"] else "NOT met"))
     b = results["background_us"]
     lines.append("background_us: worst call %d us (session), %d us (bring-up) [per-call minimum over "
                  "%d repeats; single run: %d / %d us]; gait.build %d us, stage_params %d us"
