@@ -3,16 +3,21 @@
 #
 #   SPI1 (X6 SCK, X7 MISO, X8 MOSI), mode 1, 1 MHz: the four AS5048A encoders (CS X1..X4) and
 #        the MPU-9250 (CS X5).  AS5048A: CPOL=0, CPHA=1 (docs/drivers/as5048a.md).
-#   SPI2 (Y6 SCK, Y7 MISO, Y8 MOSI), mode 3, 2 MHz: the two TMC5130A knee steppers (CS Y3, Y4).
-#   CAN1 (Y3/Y4 alt on PYBv1.1 is X9/X10 for CAN1 via the transceiver header), 1 Mbit/s: the
-#        two hip drives (CiA 402 nodes 1 and 2).  See docs/drivers/can_drive.md for the bus load.
-#   UART4 (X1/X2 alt -> we use UART6 Y1 TX, Y2 RX), 115200 8N1: the BLE-UART module.
-#   SD card: the pyboard's own slot (pyb.SDCard, block-device protocol).
+#   SPI2 (Y6 SCK, Y7 MISO, Y8 MOSI), mode 3, 2 MHz: the two TMC5130A knee steppers (CS Y5, Y11).
+#   CAN1 (Y3 RX, Y4 TX: the pyboard's CAN1 pins, to a transceiver), 1 Mbit/s: the two hip
+#        drives (CiA 402 nodes 1 and 2).  See docs/drivers/can_drive.md for the bus load.
+#   USART6 (Y1 TX, Y2 RX), 115200 8N1: the BLE-UART module.
+#   USART3 (Y9 TX, Y10 RX), 115200 8N1: the wired provisioning link (docs/security.md).
+#   SD card: the pyboard's own slot (pyb.SDCard, SDIO pins).
 #   I2C1 (X9 SCL, X10 SDA), 100 kHz: the smart battery (SBS/SMBus, docs/safety.md).
-#   LED: pyb LED 1 through machine.Pin; buzzer: PWM on Y12.
+#   LED: the red LED (A13) through machine.Pin; buzzer: PWM on Y12 (TIM3 CH4).
 #
-# Pin choices are a suggestion for a bench board; the hardware team owns the final map.  This
-# file is compiled by mpy-cross in CI but, having no board here, it is not executed by tests.
+# firmware/pinmap.py holds the wiring as data (PIN_MAP): tests/host/test_board_pins.py checks it against the
+# board's own tables (MicroPython's ports/stm32/boards/PYBV11/pins.csv and stm32f405_af.csv): no
+# pin used twice, every bus signal on a pin whose alternate functions carry it.  (Issue 12 found
+# the knee chip selects on Y3/Y4, CAN1's pins, and the wired UART on X9/X10, the battery I2C's.)
+# The hardware team owns the final map.  On the emulated board (hil_bench/mcu) main.py ->
+# build() -> bring-up runs with look-alike buses (hil_bench/stand_ins/lookalike.py).
 import machine
 
 try:
@@ -33,9 +38,8 @@ from firmware import params as P
 from firmware.compat import ticks_us
 from firmware.hw import DriverHw
 
-ENC_CS = ("X1", "X2", "X3", "X4")    # hip L, hip R, knee L, knee R
-IMU_CS = "X5"
-KNEE_CS = ("Y3", "Y4")
+from firmware.pinmap import ENC_CS, IMU_CS, KNEE_CS, BUZZER, LED, BLE_UART, WIRED_UART
+
 DRIVE_NODES = (1, 2)
 PARAM_FIRST_BLOCK = 0
 LOG_FIRST_BLOCK = 64
@@ -59,18 +63,19 @@ def build():
     sd = pyb.SDCard()
     store = P.ParamStore(sd, PARAM_FIRST_BLOCK)
     log = SdLog(sd, first_block=LOG_FIRST_BLOCK, ring_blocks=SD_RING_BLOCKS)
-    led = machine.Pin("LED_RED", machine.Pin.OUT, value=0)
-    buzzer = machine.PWM(machine.Pin("Y12"))
+    led = machine.Pin(LED, machine.Pin.OUT, value=0)
+    buzzer = machine.PWM(machine.Pin(BUZZER))
     battery = SmartBattery(machine.I2C(1, freq=100000))   # SBS smart battery (seed Sec. 2.5)
     hw = DriverHw(encoders, imu, knees, drives, log, link=None, cue=Feedback(led, buzzer),
                   store=store, ticks_us=ticks_us, battery=battery, deadline_ticks_us=ticks_us)
     # App-channel writes are authenticated (docs/security.md): the key lives in its own A/B
-    # record outside the parameter slots; it is provisioned over the wired USB/REPL UART only.
+    # record outside the parameter slots; it is provisioned over the wired provisioning UART
+    # (USART3, Y9/Y10) only.
     auth = Authenticator(KeyStore(sd))
-    uart = machine.UART(6, 115200)
+    uart = machine.UART(BLE_UART, 115200)
     link = BleLink(uart, hw, auth=auth)
     hw.link = link
     hw._pop = link.pop_event
     hw._link_tick = link.tick
-    wired = BleLink(machine.UART(1, 115200), hw, auth=auth, wired=True)
+    wired = BleLink(machine.UART(WIRED_UART, 115200), hw, auth=auth, wired=True)
     return hw, store, wired
