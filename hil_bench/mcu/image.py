@@ -24,7 +24,7 @@ CONTENTS = (
     ("firmware", True, None),
     ("hil_bench", False, ("__init__.py",)),
     ("hil_bench/stand_ins", True, None),
-    ("tests/firmware", False, ("perf_tick.py", "alloc_check.py", "session_digest.py",
+    ("tests/firmware", False, ("perf_tick.py", "alloc_check.py", "session_digest.py", "board_boot.py",
                                "tick_digest.py", "heap_session.py")),
 )
 
