@@ -56,7 +56,7 @@ alloc-check: setup
 bench: setup
 	$(PY) -m hil_bench.perf
 
-# The emulated Cortex-M (docs/performance.md s.2): Debian's qemu-system-arm + arm-none-eabi-gcc
+# The emulated Cortex-M (docs/performance.md §9): Debian's qemu-system-arm + arm-none-eabi-gcc
 # (apt-get when root), the pinned MicroPython source (MICROPY_SRC=DIR, else the vendored
 # tarball), mpy-cross and the board images, built once into .tools/mcu.  `make test` runs the
 # firmware there too (tests/host/test_three_runtimes.py); mcu-bench writes bench/mcu.json.

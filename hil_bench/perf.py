@@ -170,7 +170,7 @@ def mcu_estimate(p99_us, viper_us=0.0, mcu_json=MCU_JSON):
         return out
     out["basis"] = ("make mcu-bench (%s, %s): instructions per tick on the emulated Cortex-M x "
                     "cycles per instruction calibrated with upstream perf_bench against published "
-                    "board runs (docs/performance.md s.2)" % (os.path.relpath(mcu_json, ROOT),
+                    "board runs (docs/performance.md §9)" % (os.path.relpath(mcu_json, ROOT),
                                                               mcu.get("generated_at")))
     for key, e in mcu.get("estimates", {}).items():
         if "firmware_us" not in e:

@@ -17,7 +17,7 @@ In virtual time the overruns are host CPU time of CPython running the firmware, 
 varies with the host (caches, frequency, other tenants): reported (`deadline.overruns`, with
 `deadline.clock`), and a scenario's `max_overruns` is a warning there, not a verdict
 (hil_bench/run.py).  The firmware's deterministic cost is its instruction count on the
-emulated Cortex-M (`make mcu-bench`, docs/performance.md s.2).
+emulated Cortex-M (`make mcu-bench`, docs/performance.md §9).
 
 CPython's cyclic garbage collector is switched off during a run and called every
 GC_EVERY_TICKS ticks in the background slot: its pauses (tens of ms with MuJoCo and cantools

@@ -1,4 +1,4 @@
-# The firmware on an emulated Cortex-M (docs/performance.md s.2, docs/deploy.md s.5): the
+# The firmware on an emulated Cortex-M (docs/performance.md §9, docs/deploy.md §6): the
 # MicroPython qemu port built for the boards in boards/, the firmware deployed as .mpy bytecode
 # in a ROMFS image, run under `qemu-system-arm -icount shift=0` (1 guest us = 1000 executed
 # instructions, deterministic).

@@ -1,4 +1,4 @@
-"""python -m hil_bench.mcu setup|bench|run   (docs/performance.md s.2, docs/deploy.md s.5)
+"""python -m hil_bench.mcu setup|bench|run   (docs/performance.md §9, docs/deploy.md §6)
 
   setup            install / build what the MCU targets need (idempotent; exit 2 with the
                    one-line reason when it cannot be done here)

@@ -1,5 +1,5 @@
 """`make mcu-bench`: the firmware's cost on an emulated Cortex-M, in instructions, and what that
-means on real boards.  Writes bench/mcu.json and prints a table (docs/performance.md s.2).
+means on real boards.  Writes bench/mcu.json and prints a table (docs/performance.md §9).
 
     python -m hil_bench.mcu bench [--out bench/mcu.json] [--jobs N] [--no-m7]
 
@@ -65,10 +65,22 @@ def _json_line(text, tag):
     raise G.GuestError("no %s line in the guest output:\n%s" % (tag, text[-2000:]))
 
 
+# Images and firmware are fixed when the bench starts (a source edited during the run does
+# not mix two versions into one report): {variant: (ELF, firmware image, calibration image)}
+FIXED = {}
+
+
+def fix_inputs(variants):
+    for v in variants:
+        board = T.VARIANTS[v][0]
+        FIXED[v] = (T.firmware(v), I.build(board), I.build_calibration(board))
+
+
 def run_job(job):
     name, variant, module, argv, timeout = job
     t0 = time.time()
-    out, _ = G.run_module(variant, module, argv, timeout=timeout)
+    elf, img, _ = FIXED[variant]
+    out, _ = G.run_module(variant, module, argv, timeout=timeout, image=img, elf=elf)
     tag = "HEAP" if "heap_session" in module else "PERF"
     res = _json_line(out, tag)
     return name, res, round(time.time() - t0, 1)
@@ -76,8 +88,8 @@ def run_job(job):
 
 def run_calibration(variant):
     t0 = time.time()
-    img = I.build_calibration(T.VARIANTS[variant][0])
-    out, _ = G.run(variant, C.guest_code(variant), timeout=3600, image=img)
+    elf, _, img = FIXED[variant]
+    out, _ = G.run(variant, C.guest_code(variant), timeout=3600, image=img, elf=elf)
     return "calib_" + variant, C.parse(out), round(time.time() - t0, 1)
 
 
@@ -156,6 +168,7 @@ def build_report(results, elapsed):
     for ref in C.PUBLISHED.values():
         cal_ins.setdefault(ref["emulated_on"], r.get("calib_" + ref["emulated_on"], {}))
     cal = C.factors(cal_ins)
+    clock = {v: ins.get("clock_check") for v, ins in cal_ins.items()}
     ticks = {}
     if "ticks_m4" in r:
         ticks["m4"] = r["ticks_m4"]
@@ -209,6 +222,7 @@ def build_report(results, elapsed):
         "bring_up": bring,
         "heap": heap,
         "calibration": cal,
+        "clock_check": clock,
         "estimates": estimates(ticks, cal),
         "guest_runs_s": {k: v[1] for k, v in results.items()},
         "elapsed_s": round(elapsed, 1),
@@ -262,6 +276,12 @@ def table(rep):
         L.append("PYBv1.1 heap verdict: firmware high-water %d B vs %d B free at boot: %s (%d B left)"
                  % (v["firmware_high_water_bytes"], v["heap_free_at_boot_bytes"],
                     "fits" if v["firmware_fits"] else "does NOT fit", v["free_after_firmware_bytes"]))
+    for v, c in rep.get("clock_check", {}).items():
+        if c:
+            L.append("clock check on %s: %d passes of a 2-instruction asm_thumb loop read as %d us "
+                     "(expected %d instructions = %d us)" % (v, c["passes"], c["measured_us"],
+                                                            c["expected_instructions"],
+                                                            c["expected_instructions"] // 1000))
     L.append("calibration (published us x MHz / emulated instructions = cycles per instruction):")
     for key, c in rep["calibration"].items():
         L.append("  %-15s %-60s median %s [%s..%s]" % (key, c["board"][:60], c["cpi_median"],
@@ -295,8 +315,10 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.jobs < 1:
         ap.error("--jobs must be >= 1")
+    variants = [v for v in T.VARIANTS if not (a.no_m7 and v.startswith("H743"))]
     try:
-        T.setup([v for v in T.VARIANTS if not (a.no_m7 and v.startswith("H743"))])
+        T.setup(variants)
+        fix_inputs(variants)
     except T.Missing as e:
         print("mcu-bench: " + str(e), file=sys.stderr)
         return 2

@@ -72,9 +72,24 @@ def sources(src=None):
     return out
 
 
+# The clock check: an inline-assembler loop of exactly 2 instructions per pass (subs, bne);
+# n passes must read as 2n ns on the guest's ticks_us if 1 us is 1000 executed instructions.
+CLOCK_CHECK = """import time, micropython
+@micropython.asm_thumb
+def _spin(r0):
+    label(loop)
+    sub(r0, r0, 1)
+    bne(loop)
+t0 = time.ticks_us()
+_spin(%d)
+print('CLOCK', time.ticks_diff(time.ticks_us(), t0))
+"""
+CLOCK_PASSES = 5000000
+
+
 def guest_code(variant):
-    """Raw-REPL code that runs this variant's calibration modules one after the other."""
-    lines = ["import gc"]
+    """Raw-REPL code: the clock check, then this variant's calibration modules in turn."""
+    lines = [CLOCK_CHECK % CLOCK_PASSES, "import gc"]
     for key, ref in PUBLISHED.items():
         if ref["emulated_on"] != variant:
             continue
@@ -90,6 +105,10 @@ def parse(text):
     """{module: emulated instructions} from the guest's 'CAL module time norm result' lines."""
     got = {}
     for line in text.splitlines():
+        if line.startswith("CLOCK "):
+            got["clock_check"] = {"passes": CLOCK_PASSES, "expected_instructions": 2 * CLOCK_PASSES,
+                                  "measured_us": int(line.split()[1]),
+                                  "measured_instructions": int(line.split()[1]) * 1000}
         if line.startswith("CAL "):
             parts = line.split()
             us = int(parts[2])

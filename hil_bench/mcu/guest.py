@@ -19,24 +19,25 @@ class GuestError(RuntimeError):
     pass
 
 
-def command(variant, romfs=None):
+def command(variant, romfs=None, elf=None):
     board = T.VARIANTS[variant][0]
     machine, romfs_addr = T.MACHINES[board]
     cmd = ["qemu-system-arm", "-machine", machine, "-nographic", "-monitor", "null",
            "-semihosting", "-icount", "shift=0", "-serial", "stdio",
-           "-kernel", str(T.firmware(variant))]
+           "-kernel", str(elf or T.firmware(variant))]
     if romfs is not None:
         cmd += ["-device", "loader,file=%s,addr=0x%08x,force-raw=on" % (romfs, romfs_addr)]
     return cmd
 
 
-def run(variant, code, timeout=600, image=None):
+def run(variant, code, timeout=600, image=None, elf=None):
     """Boot a guest, execute `code` (a few lines: imports of .mpy modules from /rom) in the raw
     REPL and return (stdout text, host seconds).  Raises GuestError on a guest exception.
-    image: the ROMFS image (default: the firmware image of the variant's board)."""
+    image: the ROMFS image (default: the firmware image of the variant's board); elf: the
+    firmware (default: the variant's, rebuilt if its board definition changed)."""
     board = T.VARIANTS[variant][0]
     img = image or I.build(board)
-    p = subprocess.Popen(command(variant, img), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+    p = subprocess.Popen(command(variant, img, elf), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE)
     t0 = time.time()
     try:
@@ -85,11 +86,11 @@ def _read_until(p, marker, t0, timeout):
     return buf[:i]
 
 
-def run_module(variant, module, argv=(), timeout=600):
+def run_module(variant, module, argv=(), timeout=600, image=None, elf=None):
     """Import a guest-side script module (which runs on import, as perf_tick does) with sys.argv
     set; SystemExit is caught so a script's exit status comes back as a line 'EXIT n'."""
     args = ", ".join(repr(a) for a in (module,) + tuple(argv))
     code = ("import sys\nsys.argv.clear()\nsys.argv.extend([%s])\n"
             "try:\n    import %s\nexcept SystemExit as e:\n"
             "    print('EXIT', e.args[0] if e.args else 0)\n" % (args, module))
-    return run(variant, code, timeout)
+    return run(variant, code, timeout, image, elf)

@@ -1,4 +1,4 @@
-"""The ROMFS image a guest boots with: the firmware as a board receives it (docs/deploy.md s.5).
+"""The ROMFS image a guest boots with: the firmware as a board receives it (docs/deploy.md §6).
 
 Every module is compiled on the host by the mpy-cross of the pinned MicroPython source, with the
 board's -march (as `phoenix fw build --arch` does), and packed with mpremote's ROMFS builder.

@@ -1,5 +1,5 @@
 # Phoenix board for the MicroPython qemu port (BOARD_DIR=): the RAM and VM of an STM32H743
-# (Cortex-M7 @480 MHz, NUCLEO_H743ZI) on QEMU's MPS2 AN500 (Cortex-M7).  docs/performance.md s.2.
+# (Cortex-M7 @480 MHz, NUCLEO_H743ZI) on QEMU's MPS2 AN500 (Cortex-M7).  docs/performance.md §9.
 #
 # Heap: the stm32 port's stm32h743.ld puts the 16 KiB stack at the top of the 512 KiB AXI SRAM
 # and gives the GC heap the rest after .data + .bss (~16 KiB without networking):

@@ -1,5 +1,5 @@
 # Phoenix board for the MicroPython qemu port (BOARD_DIR=): the RAM and VM of a PYBv1.1
-# (STM32F405RG, Cortex-M4F @168 MHz) on QEMU's MPS2 AN386 (Cortex-M4).  docs/performance.md s.2.
+# (STM32F405RG, Cortex-M4F @168 MHz) on QEMU's MPS2 AN386 (Cortex-M4).  docs/performance.md §9.
 #
 # Heap: the stm32 port's stm32f405.ld puts the 16 KiB stack at the top of the 128 KiB
 # SRAM1+SRAM2 and gives the GC heap everything between the end of .bss and the stack:
@@ -22,7 +22,7 @@ MICROPY_STACK_SIZE = 16384
 # Double-precision floats, as the PYBV11 "DP" variant (boards/PYBV11/mpconfigvariant_DP.mk):
 # gait.build() (background, not the tick) computes the gait nodes in floats, and with the
 # default single precision a PYBv1.1 builds different splines than the host (the session's
-# digest differs from CPython's: docs/performance.md s.2).  The M4F's FPU is single precision,
+# digest differs from CPython's: docs/performance.md §9).  The M4F's FPU is single precision,
 # so doubles are software floats here, which costs background time only.
 MICROPY_FLOAT_IMPL = double
 SUPPORTS_HARDWARE_FP_SINGLE = 1
