@@ -1,4 +1,4 @@
-# The real drivers + firmware/hw.py DriverHw on the byte-level chip stubs of hil_bench/stand_ins/chips/.
+# The real drivers + firmware/hw.py DriverHw on the byte-level chip stubs of stand_ins/chips/.
 #
 # MicroPython-compatible (all three runtimes).  What `make alloc-check`, the drivers-stack session
 # test and `make bench` run when they want "the firmware as it runs on a board, minus the board":
