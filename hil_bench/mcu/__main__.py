@@ -8,6 +8,7 @@
                    (e.g. tests.firmware.tick_digest) with sys.argv = [MOD, ARGS...], print its
                    output
 """
+import os
 import sys
 
 
@@ -23,8 +24,10 @@ def main(argv=None):
         try:
             T.setup()
         except T.Missing as e:
+            # not root and no toolchain: the MCU targets skip with this one line (CI, which
+            # sets PHOENIX_REQUIRE_MCU, fails instead)
             print("mcu: " + str(e), file=sys.stderr)
-            return 2
+            return 2 if os.environ.get("PHOENIX_REQUIRE_MCU") else 0
         print("mcu: toolchain ready in %s" % T.CACHE)
         return 0
     if cmd == "bench":

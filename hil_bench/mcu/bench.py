@@ -319,9 +319,9 @@ def main(argv=None):
     try:
         T.setup(variants)
         fix_inputs(variants)
-    except T.Missing as e:
+    except T.Missing as e:   # the one-line skip (a failure where PHOENIX_REQUIRE_MCU is set)
         print("mcu-bench: " + str(e), file=sys.stderr)
-        return 2
+        return 2 if os.environ.get("PHOENIX_REQUIRE_MCU") else 0
     t0 = time.time()
     results = collect(a.jobs, a.no_m7)
     rep = build_report(results, time.time() - t0)
