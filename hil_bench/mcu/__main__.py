@@ -1,7 +1,8 @@
 """python -m hil_bench.mcu setup|bench|run   (docs/performance.md §9, docs/deploy.md §6)
 
-  setup            install / build what the MCU targets need (idempotent; exit 2 with the
-                   one-line reason when it cannot be done here)
+  setup            install / build what the MCU targets need (idempotent; when it cannot be
+                   done here, the one-line reason and exit 0: the MCU targets skip; exit 2
+                   when PHOENIX_REQUIRE_MCU is set, as .ci/run does)
   bench [...]      `make mcu-bench`: bench/mcu.json and a table
   run VARIANT MOD [ARGS...]
                    boot a guest (PYBV11, PYBV11-3M, H743, H743-3M), import the ROMFS module MOD
