@@ -1,4 +1,4 @@
-# The real drivers + firmware/hw.py DriverHw on the byte-level chip stubs of tests/firmware/.
+# The real drivers + firmware/hw.py DriverHw on the byte-level chip stubs of stand_ins/chips/.
 #
 # MicroPython-compatible (all three runtimes).  What `make alloc-check`, the drivers-stack session
 # test and `make bench` run when they want "the firmware as it runs on a board, minus the board":
@@ -38,12 +38,12 @@ from firmware.drivers import ble as BLE
 from firmware.drivers import feedback as FB
 from firmware.hw import DriverHw
 from hil_bench.stand_ins.scripted_pilot import ScriptedPilot, ScriptedRun, DEFAULT_SESSION
-from tests.firmware.fakebus import FakePin, FakeSPI
-from tests.firmware.stub_as5048a import StubAS5048A
-from tests.firmware.stub_mpu9250 import StubMPU9250, IMAGE_SIZE
-from tests.firmware.stub_tmc5130 import StubTMC5130, RAMP_STAT
-from tests.firmware.stub_cia402 import FakeCAN, StubDrive
-from tests.firmware.ramdisk import RamBlockDev
+from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
+from hil_bench.stand_ins.chips.stub_as5048a import StubAS5048A
+from hil_bench.stand_ins.chips.stub_mpu9250 import StubMPU9250, IMAGE_SIZE
+from hil_bench.stand_ins.chips.stub_tmc5130 import StubTMC5130, RAMP_STAT
+from hil_bench.stand_ins.chips.stub_cia402 import FakeCAN, StubDrive
+from hil_bench.stand_ins.chips.ramdisk import RamBlockDev
 
 _LAG_SHIFT = 3            # as loopback_hw: ~8 ms time constant
 _VEL_LIM = 2000000        # mdeg/s clamp of the plant rate (keeps units * 256 below 2**30)
@@ -372,7 +372,7 @@ class StubSession(ScriptedRun):
     One step() = devices (1 ms) -> pilot -> Loop.tick() -> plant -> Loop.background()."""
 
     def __init__(self, values=None, session=DEFAULT_SESSION, ticks_us=None, max_boot_ticks=3000,
-                 boot=True):
+                 boot=True, start=True):
         values = values if values is not None else P.defaults()
         seated = values[P.P_SEATED_ANGLE_DEG] * 1000 // P.TABLE[P.P_SEATED_ANGLE_DEG][3]
         self.board = StubBoard(seated)
@@ -380,7 +380,8 @@ class StubSession(ScriptedRun):
         self.loop = Loop(self.hw, values)
         self.hw.attach(self.loop)
         self.pilot = ScriptedPilot(session)
-        self.problems = self.hw.start(dmp_image=self.board.dmp_image)
+        # start=False: the caller runs self.start() itself (to time or measure it)
+        self.problems = self.start() if start else []
         self.piloting = 0
         self.visited = 0
         self.ticks = 0
@@ -389,6 +390,11 @@ class StubSession(ScriptedRun):
         self._hb_ms = 0
         if boot:
             self.bring_up(max_boot_ticks)
+
+    def start(self):
+        """DriverHw.start(): encoder diagnostics, IMU init with the DMP upload, homing started."""
+        self.problems = self.hw.start(dmp_image=self.board.dmp_image)
+        return self.problems
 
     def bring_up(self, max_ticks):
         """Tick and run background until the stack is ready for the pilot, then hand over to
