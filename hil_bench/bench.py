@@ -305,6 +305,16 @@ class Bench:
     def sd_image(self):
         return self.sd_twin.image()
 
+    def drain_log(self, max_tries=200):
+        """After a run: seal the partial log block and let the card take everything.  The card
+        twin runs on the bench's clock, so each try lets 10 ms of card time pass.  Returns True
+        when nothing is left in RAM."""
+        for _ in range(max_tries):
+            if self.hw.sd.close() == 0:
+                return True
+            self.t += 0.01
+        return False
+
     def close(self):
         if self.can_recorder is not None:
             self.can_recorder.close()

@@ -18,7 +18,7 @@ firmware did:
   fall          the plant's fall detector; "caused" only if the fault-free run did not fall by
                 the same time
   loaded knee   clutch releases while the knee carried > 25 % body weight after the injection,
-                beyond those of the fault-free run in the same time window (hil_bench/run.py)
+                beyond those of the fault-free run in the same time window (hil_bench/metrics.py)
   log           records on the card + records counted lost + records still in RAM = ticks
                 ("unaccounted" must be 0)
   params        boot cases: the slot / defaults the firmware loaded, and whether a damaged set
@@ -359,9 +359,10 @@ class _Ctx:
 
     def __init__(self, case, opts):
         from firmware import params as P
-        from hil_bench import run as R
         from hil_bench import scenario as S
         from hil_bench.bench import Bench
+        from hil_bench.metrics import Metrics
+        from hil_bench.plant.pilot_intent import PilotBehaviour
 
         self.t_wall = time.time()
         self.opts = opts
@@ -378,23 +379,17 @@ class _Ctx:
         self.b = b = Bench(plant=opts.get("plant") or "ideal", seed=int(opts.get("seed", 0)),
                            values=vals, **boot_kw)
         self.runner = runner = S.Runner(sc, b)
-        self.metrics = metrics = R.Metrics(b, int(sc.max_s * 1000) + 10)
+        self.metrics = metrics = Metrics(b, int(sc.max_s * 1000) + 10)
         self.watch = watch = _Watch(b, case, self.window)
         if case is not None and case["timing"] == "boot":
             watch.injected_at = 0.0
             watch.inj_tick = 0
             watch.inj_state = "boot"
-        pilot = getattr(b.plant, "pilot", None)
-        if pilot is not None:
-            pilot.intent = "stay"
-        n_fired = [0]
-        intent = getattr(R, "pilot_intent", None)   # the dynamic plant's pilot model
+        pilot = PilotBehaviour(b.plant, runner)   # the dynamic plant's pilot model
 
         def after():
             runner.after_tick()
-            if pilot is not None and intent is not None and len(runner.log) != n_fired[0]:
-                n_fired[0] = len(runner.log)
-                pilot.intent = intent(runner.log[-1], pilot.intent)
+            pilot.after_tick()
             metrics.after_tick()
             watch.after_tick()
 
@@ -503,10 +498,7 @@ def _result(ctx, case):
     t_end = b.t                      # before the drain below moves the card's clock on
     # drain the log as run.py does, then account for every record
     sd = b.hw.sd
-    for _ in range(200):
-        if sd.close() == 0:
-            break
-        b.t += 0.01
+    b.drain_log()
     from firmware.drivers import sdlog as SDL
 
     off = getattr(SDL, "_OFF_COUNT", 12)     # record count in a block header (sdlog.md)

@@ -84,7 +84,8 @@ class PilotModel:
     pilot commanded standing up: the hip extension that follows is a stand-up) or "stay" (the
     pilot did not: hips extending while bent forward on the seat are the bent-to-seated abort,
     seed Sec. 4.5, and the pilot must not push up off the chair).  Only the seated -> stand_up
-    decision reads it; the bench sets it from the pilot's own button presses (hil_bench/run.py).
+    decision reads it; the bench sets it from the pilot's own button presses
+    (hil_bench/plant/pilot_intent.py).
     """
 
     MODES = ("auto", "seated", "stand_up", "upright", "sit_down", "off")

@@ -72,7 +72,7 @@ def test_pilot_share_is_bounded_measured_and_reported(rep):
 
 
 def test_no_loaded_knee_unlocks(rep):
-    # hil_bench/run.py: a clutch letting go while its knee carries > 0.25 BW; sitting down,
+    # hil_bench/metrics.py: a clutch letting go while its knee carries > 0.25 BW; sitting down,
     # where the seed unlocks both loaded knees on purpose, is counted separately
     assert rep["gait"]["loaded_knee_unlocks"] == 0, rep["gait"]["loaded_knee_unlock_events"]
 
