@@ -11,7 +11,7 @@ NODE ?= node
 MPY_WASM := $(NODE) tools/mpy_wasm.mjs
 ARGS ?=
 
-.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign fuzz clean
+.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign walk-campaign fuzz clean
 
 setup: $(VENV)/.stamp $(WASM_DIR)/.stamp
 
@@ -59,6 +59,12 @@ bench: setup
 # scenario, local processes (ARGS="--jobs 4", "--dask local", "--plant dynamic", ...)
 campaign: setup
 	$(PY) -m hil_bench.campaign $(ARGS)
+
+# Walk campaign (docs/bench.md s.8): Monte Carlo of the fault-free walk on the dynamic plant across
+# noise seeds, pilot sizes, step times and pilot-model strength/timing; out/walk_campaign/
+# (ARGS="--runs 20", "--corners", "--dask local", "--params FILE", ...)
+walk-campaign: setup
+	$(PY) -m hil_bench.walk_campaign $(ARGS)
 
 # docs/security.md s.8: >= 10^6 random and mutated frames through the firmware's BLE parser inside
 # the running control loop; writes out/fuzz.json, exit status 1 on any violation.

@@ -20,6 +20,8 @@ ACTIVE = set(s for s in range(12) if F.is_active(s))
 LOADED_KNEE_BW = 0.25
 # The swing foot has lifted off when its lowest point is this far above the floor.
 SWING_OFF_M = 0.002
+# Standing "holds still" (issue 14): within 1 deg of the set point from 1 s after the transition.
+STAND_SETTLE_MS = 1000
 
 
 class Metrics:
@@ -44,6 +46,10 @@ class Metrics:
         self.bw = bench.anthro.body_weight_n if hasattr(bench.anthro, "body_weight_n") else 900.0
         self.single_entry = None
         self.swing_off = None
+        # per swing (one entry per single stance): its mid-swing minimum toe clearance
+        self.toe_steps = []
+        # standing: the largest |reference - hip| once standing has lasted STAND_SETTLE_MS
+        self.standing_err_max_deg = 0.0
         # supervisor log word changes (t_s, tick, word): fault detection and its latency
         self.fault_events = []
         self._faults_word = 0
@@ -68,6 +74,7 @@ class Metrics:
             if st == F.SINGLE_STANCE:
                 self.single_entry = t
                 self.swing_off = None
+                self.toe_steps.append(math.inf)
             if st == F.DOUBLE_STANCE and hasattr(plant, "foot_position_m"):
                 v = self._foot_speed(fsm.swing)
                 if v is not None:
@@ -94,8 +101,15 @@ class Metrics:
                 frac = (t - self.swing_off) / (t_end - self.swing_off)
                 if 0.25 <= frac <= 0.75:
                     self.toe_min = min(self.toe_min, c)
+                    self.toe_steps[-1] = min(self.toe_steps[-1], c)
             elif dur > 0 and (t - self.single_entry) / dur >= 0.75:
                 self.toe_min = min(self.toe_min, c)
+                self.toe_steps[-1] = min(self.toe_steps[-1], c)
+        if st == F.STANDING and fsm.t_ms >= STAND_SETTLE_MS:
+            for leg in range(2):
+                e = abs(out[L.O_REF_L + leg] / 1000.0 - plant.hip_angle_deg(leg))
+                if e > self.standing_err_max_deg:
+                    self.standing_err_max_deg = e
         # loaded-knee unlock: the clutch lets go while the knee carries weight
         for leg in range(2):
             eng = bool(b.knee_twins[leg].clutch_engaged)

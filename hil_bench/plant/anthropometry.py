@@ -72,6 +72,14 @@ SHANK_BRACE_COM_FROM_SOLE = 0.35
 BRACE_LENGTH_FRACTION = 0.8  # braces are rods covering 80 % of their segment
 
 
+# The pilots the Phoenix is built for: the seed's universal leg braces "fit from the 5th
+# percentile to the 95th percentile" (Ch. 2.2).  The seed gives no numbers; these are the usual
+# adult stature figures (US adults: 5th-percentile woman about 1.52 m, 95th-percentile man about
+# 1.88 m) and the masses of body-mass indices 19-30 at those heights, clipped.  An engineering
+# range for the walk campaign (hil_bench/walk_campaign.py), not a measured distribution.
+SIZE_RANGE = {"height_m": (1.52, 1.88), "mass_kg": (45.0, 105.0)}
+
+
 @dataclass(frozen=True)
 class Segment:
     """One rigid link of the 5-link model (both legs use the same shank and thigh)."""
