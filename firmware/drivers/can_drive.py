@@ -63,6 +63,14 @@ PS_UNKNOWN = const(8)
 
 MODE_CST = const(10)  # FS §7
 
+# What the drives do when the master is gone (FS §3, §8; CiA 402 6007h / 605Ah, docs/drivers/
+# can_drive.md "Master lost"): a lost connection (RPDO deadline 1400h:5, master heartbeat
+# 1016h) is a quick stop (6007h = 3), and the quick stop decelerates on the quick-stop ramp and
+# stays in Quick stop active (605Ah = 6), where the drive holds the hip with its own loop.
+MASTER_NODE_ID = const(0x7F)   # the master's heartbeat COB-ID is 0x700 + this
+ABORT_CONN_QUICK_STOP = const(3)
+QS_OPTION_RAMP_HOLD = const(6)
+
 # EMCY error register bits (FS §9)
 ER_GENERIC = const(0x01)
 ER_CURRENT = const(0x02)
@@ -167,7 +175,7 @@ class CanMaster:
     def __init__(self, can, node_ids=(1, 2), gear=GEAR_RATIO, pos_per_rev=POS_PER_OUTPUT_REV,
                  hb_period_ms=50, hb_timeout_ms=150, rpdo_timeout_ms=20,
                  max_torque_mNm=PEAK_OUTPUT_mNm, boot_timeout_ms=1000, sdo_timeout_ms=100,
-                 enable_timeout_ms=500):
+                 enable_timeout_ms=500, master_id=MASTER_NODE_ID):
         self._send = can.send
         self._recv = can.recv
         self._any = can.any
@@ -190,6 +198,13 @@ class CanMaster:
         self._rpdo = [bytearray(4), bytearray(4)]
         self._rpdo_id = array("i", [COB_RPDO1 + node_ids[0], COB_RPDO1 + node_ids[1]])
         self._sync = bytearray(0)
+        # heartbeat producer of the master (FS §3): the drives' 1016h consumer watches it
+        self._hb = bytearray(1)
+        self._hb[0] = HB_OPERATIONAL
+        self._hb_id = COB_HEARTBEAT + master_id
+        self.master_id = master_id
+        self._hb_t = 0
+        self.hb_sent = 0
         self._nmt = bytearray(2)
         self._sdo = bytearray(8)
         self._sdo_resp = bytearray(8)
@@ -429,6 +444,9 @@ class CanMaster:
         ps = self.pstate[leg]
         k = self._fr[leg]
         if k:
+            if ps == PS_QUICK_STOP_ACTIVE:
+                self._fr[leg] = 0
+                return CW_ENABLE_OPERATION         # FS §6 transition 16: leave the hold
             if k == 1:
                 self._fr[leg] = 2
                 return CW_DISABLE_VOLTAGE          # bit 7 low first ...
@@ -445,7 +463,10 @@ class CanMaster:
         if ps == PS_READY_TO_SWITCH_ON:
             return CW_SWITCH_ON
         if ps == PS_QUICK_STOP_ACTIVE:
-            return CW_DISABLE_VOLTAGE
+            # the drive quick-stopped on its own (master lost, 6007h): it holds the hip with its
+            # own loop; keep it there (a quick stop command keeps Quick stop active, FS §6).
+            # Leaving the hold is a new bring-up (restart()), decided by the supervisor.
+            return CW_QUICK_STOP
         return CW_ENABLE_OPERATION                 # Switched on -> enable; enabled -> keep
 
     def command(self, torque_l_mNm, torque_r_mNm):
@@ -460,6 +481,10 @@ class CanMaster:
             self._mflags |= F_BUS_OFF
             self.flags |= F_BUS_OFF
             self.flags_seen |= F_BUS_OFF
+            # what the drives did meanwhile is unknown (a lost master makes them quick-stop,
+            # 6007h): never resume with Enable operation before a fresh statusword says so
+            self.pstate[0] = PS_UNKNOWN
+            self.pstate[1] = PS_UNKNOWN
             return
         ok = True
         pstate = self.pstate
@@ -498,6 +523,15 @@ class CanMaster:
             self.sync_count = (self.sync_count + 1) & _LIM30
         else:
             ok = False
+        # the master's own heartbeat, every hb_period_ms (the drives quick-stop without it)
+        h = self._hb_t + 1
+        if h >= self.hb_period_ms:
+            h = 0
+            if self._tx(self._hb, self._hb_id):
+                self.hb_sent = (self.hb_sent + 1) & _LIM30
+            else:
+                ok = False
+        self._hb_t = h
         if ok:
             self._mflags &= ~(F_BUS_OFF | F_SEND_FAIL)
         self.flags = self._mflags | self.leg_flags[0] | self.leg_flags[1]
@@ -522,10 +556,12 @@ class CanMaster:
         self.enable_req = 0
 
     def fault_reset(self, leg=-1):
-        """Request the fault-reset edge (FS §6: 0x0000 then 0x0080) for one or both drives; the
-        supervisor decides when (FS §10 step 6)."""
+        """Request the fault-reset edge (FS §6: 0x0000 then 0x0080) for one or both drives, or,
+        for a drive holding in Quick stop active after losing the master, Enable operation
+        (transition 16); the supervisor decides when (FS §10 step 6)."""
         for i in range(2):
-            if (leg < 0 or leg == i) and self.pstate[i] in (PS_FAULT, PS_FAULT_REACTION_ACTIVE):
+            if (leg < 0 or leg == i) and self.pstate[i] in (PS_FAULT, PS_FAULT_REACTION_ACTIVE,
+                                                            PS_QUICK_STOP_ACTIVE):
                 self._fr[i] = 1
                 self.fault_resets[i] += 1
         # EMCY flags stay until the drive says "error reset" (EMCY 0000)
@@ -575,7 +611,9 @@ class CanMaster:
                 (_DL, 0x60C2, 1, 1, 1),                                # interpolation period
                 (_DL, 0x60C2, 2, 1, 0xFD),                             # ... x 10^-3 s
                 (_DL, 0x1017, 0, 2, self.hb_period_ms),                # heartbeat producer
-                (_DL, 0x6007, 0, 2, 1),                                # abort connection: fault
+                (_DL, 0x1016, 1, 4, (self.master_id << 16) | self.hb_timeout_ms),  # consumer
+                (_DL, 0x605A, 0, 2, QS_OPTION_RAMP_HOLD),              # quick stop: ramp, hold
+                (_DL, 0x6007, 0, 2, ABORT_CONN_QUICK_STOP),            # master lost: quick stop
                 (_UL_RATED, 0x6076, 0, 4, 0),                          # motor rated torque mNm
                 (_DL_MAXTQ, 0x6072, 0, 2, 0),                          # max torque per mille
                 (_DL, 0x6060, 0, 1, MODE_CST),                         # modes of operation

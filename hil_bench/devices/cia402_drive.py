@@ -19,7 +19,17 @@ What it implements:
   exactly the FS §5 "suggested CST set" (the layout in the DBC); any other mapping is refused
   with abort 06040041h when sub 0 is written, so a master that maps wrongly fails loudly.
 * SYNC: synchronous RPDO1 data are applied, then TPDO1/TPDO2 sent (transmission type n = every
-  n-th SYNC).  RPDO deadline monitoring from 1400h:5 (EMCY 8250h + Fault, per 6007h).
+  n-th SYNC).  RPDO deadline monitoring from 1400h:5 (EMCY 8250h).
+* Heartbeat consumer 1016h:1 (FS §3: bits 23..16 the producer's node-ID, 15..0 the time in ms):
+  armed by the first heartbeat received from that node, EMCY 8130h when the next one is late
+  (CiA 301 heartbeat consumer; re-armed when heartbeats come back).
+* Lost master (an RPDO deadline or heartbeat-consumer timeout in Operation enabled) -> the
+  abort connection option 6007h (FS §8): 0 no action, 1 fault, 2 disable voltage, 3 quick stop.
+  Quick stop (from 6007h = 3 or the controlword, FS §6 transition 11) -> the quick stop option
+  605Ah: 0 coast (Switch on disabled at once); 1..4 stop, then Switch on disabled; 5..8 stop and
+  stay in Quick stop active, holding the position reached with the drive's own position loop
+  (``hold_kp_nm_per_deg`` / ``hold_kd_nms_per_deg``, limited by 6072h).  The ramp itself is
+  the hold's damping (the hip is slowed to a stop around where it was).
 * CiA 402 power state machine (FS §6) driven by the controlword; statusword per the FS §6 masks,
   bit 12 "target torque used" in CST (FS §8).
 * CST (6060h = 10): target torque 6071h (per mille of 6076h) limited by 6072h and the 152 N·m
@@ -77,7 +87,7 @@ ABORT_STATE = 0x08000022
 
 # EMCY (FS §9): code, error register
 EMCY_FAULTS = {"overcurrent": (0x2310, 0x03), "overtemp": (0x4310, 0x09),
-               "rpdo_timeout": (0x8250, 0x11)}
+               "rpdo_timeout": (0x8250, 0x11), "heartbeat": (0x8130, 0x11)}
 
 # FS §5 suggested CST set: the only mappings the twin supports
 RPDO1_MAP = [0x60400010, 0x60710010]
@@ -106,7 +116,8 @@ class Cia402Drive:
     bus_off = False
 
     def __init__(self, network, node_id, rated_torque_mNm=419, gear=100, peak_output_nm=152.0,
-                 tau_current_s=0.5e-3, pos_per_rev=409600, seed=0, dbc=None, name=None):
+                 tau_current_s=0.5e-3, pos_per_rev=409600, seed=0, dbc=None, name=None,
+                 hold_kp_nm_per_deg=10.0, hold_kd_nms_per_deg=0.6, standstill_deg_s=2.0):
         self.node_id = node_id
         self.name = name or "hip_drive_%d" % node_id
         self.db = dbc or load_dbc()
@@ -115,6 +126,13 @@ class Cia402Drive:
         self.peak_output_nm = peak_output_nm
         self.tau_current_s = tau_current_s
         self.pos_per_rev = pos_per_rev
+        # the drive's own position hold in Quick stop active (manufacturer tuning, not a CiA
+        # object): stiffness and damping at the hip output
+        self.hold_kp = hold_kp_nm_per_deg
+        self.hold_kd = hold_kd_nms_per_deg
+        self.standstill_deg_s = standstill_deg_s
+        self.hold_deg = 0.0
+        self.connection_losses = []              # (time_s, EMCY code, 6007h reaction)
         self.rng = random.Random(seed)
         # knobs
         self.tpdo_loss_rate = 0.0
@@ -157,7 +175,10 @@ class Cia402Drive:
             (0x1600, 0): _Entry("u8", "rw", 0),
             (0x1600, 1): _Entry("u32", "rw", 0),
             (0x1600, 2): _Entry("u32", "rw", 0),
+            (0x1016, 0): _Entry("u8", "ro", 1),               # one consumer entry
+            (0x1016, 1): _Entry("u32", "rw", 0),
             (0x6007, 0): _Entry("i16", "rw", 1),
+            (0x605A, 0): _Entry("i16", "rw", 2),
             (0x603F, 0): _Entry("u16", "ro", 0),
             (0x6040, 0): _Entry("u16", "rw", 0),
             (0x6041, 0): _Entry("u16", "ro", 0),
@@ -209,7 +230,11 @@ class Cia402Drive:
         self._sync_n = 0
         self._rpdo_latched = None
         self._rpdo_age_s = 0.0
+        self._rpdo_lost = False
         self._last_cw = 0
+        self._hb_consumer_seen = False           # armed by the first heartbeat (CiA 301)
+        self._hb_consumer_age_s = 0.0
+        self._hb_consumer_lost = False
         self._send(0x700 + self.node_id, {"nmt_state": BOOTUP})
 
     # ------------------------------------------------------------------ plant interface
@@ -224,6 +249,8 @@ class Cia402Drive:
 
     def demand_nm(self):
         """Output torque the drive is asked to produce now (before the current-loop lag)."""
+        if self.state == QUICK_STOP_ACTIVE:
+            return self._hold_nm()
         if not (self.nmt == OPERATIONAL and self.state == OPERATION_ENABLED
                 and self._get(0x6061) == 10):
             return 0.0
@@ -231,6 +258,39 @@ class Cia402Drive:
         p = max(-lim, min(lim, self._get(0x6071) + self._get(0x60B2)))
         nm = p / 1000.0 * self.rated_torque_mNm / 1000.0 * self.gear
         return max(-self.peak_output_nm, min(self.peak_output_nm, nm))
+
+    def _hold_nm(self):
+        """Quick stop active: the drive's position loop around the position where the quick stop
+        began (the quick-stop ramp's deceleration is this loop's damping), limited by 6072h."""
+        nm = -self.hold_kp * (self.angle_deg - self.hold_deg) - self.hold_kd * self.vel_deg_s
+        lim = self._get(0x6072) / 1000.0 * self.rated_torque_mNm / 1000.0 * self.gear
+        lim = min(lim, self.peak_output_nm)
+        return max(-lim, min(lim, nm))
+
+    def _enter_quick_stop(self):
+        """FS §6 transition 11 (controlword or 6007h = 3), then per 605Ah."""
+        qs = self._get(0x605A)
+        if qs == 0:
+            self.state = SWITCH_ON_DISABLED          # disable drive function: the hip coasts
+            return
+        self.state = QUICK_STOP_ACTIVE
+        self.hold_deg = self.angle_deg
+
+    def _connection_lost(self, code):
+        """The master is gone (RPDO deadline / heartbeat consumer): EMCY, then 6007h."""
+        reaction = self._get(0x6007)
+        self.connection_losses.append((round(self.time_s, 4), code, reaction))
+        self.od[(0x603F, 0)].value = code
+        if reaction == 1:
+            self._enter_fault("rpdo_timeout" if code == 0x8250 else "heartbeat")
+            return
+        self._emcy(code, 0x11)                       # generic + communication (FS §9)
+        if self.state != OPERATION_ENABLED:
+            return
+        if reaction == 2:
+            self.state = SWITCH_ON_DISABLED          # disable voltage: torque off
+        elif reaction == 3:
+            self._enter_quick_stop()
 
     # ------------------------------------------------------------------ knobs
     def drop_tpdos(self, n):
@@ -270,8 +330,21 @@ class Cia402Drive:
         if self.nmt == OPERATIONAL and self.state == OPERATION_ENABLED:
             self._rpdo_age_s += dt_s
             et = self._get(0x1400, 5)
-            if et and self._rpdo_age_s * 1000.0 > et and self._get(0x6007) == 1:
-                self._enter_fault("rpdo_timeout")
+            if et and self._rpdo_age_s * 1000.0 > et and not self._rpdo_lost:
+                self._rpdo_lost = True               # once, until the next RPDO
+                self._connection_lost(0x8250)
+        # heartbeat consumer (1016h:1): armed by the first heartbeat from the watched node
+        hb = self._get(0x1016, 1)
+        if hb & 0xFFFF and self._hb_consumer_seen and not self._hb_consumer_lost \
+                and self.nmt in (PRE_OPERATIONAL, OPERATIONAL):
+            self._hb_consumer_age_s += dt_s
+            if self._hb_consumer_age_s * 1000.0 > (hb & 0xFFFF):
+                self._hb_consumer_lost = True
+                self._connection_lost(0x8130)
+        # quick stop with 605Ah 1..4: once stopped, Switch on disabled (FS §6 transition 12)
+        if self.state == QUICK_STOP_ACTIVE and 1 <= self._get(0x605A) <= 4 \
+                and abs(self.vel_deg_s) < self.standstill_deg_s:
+            self.state = SWITCH_ON_DISABLED
         # heartbeat producer (1017h, ms)
         period = self._get(0x1017)
         if period and self.heartbeat_enabled and self.nmt != BOOTUP:
@@ -291,6 +364,12 @@ class Cia402Drive:
         elif can_id == 0x080:
             if self.nmt == OPERATIONAL:
                 self._on_sync()
+        elif 0x701 <= can_id <= 0x77F and can_id != 0x700 + n:
+            # heartbeat consumer (FS §3): the node watched by 1016h:1
+            if len(data) >= 1 and (self._get(0x1016, 1) >> 16) & 0x7F == can_id - 0x700:
+                self._hb_consumer_seen = True
+                self._hb_consumer_age_s = 0.0
+                self._hb_consumer_lost = False
         elif can_id == 0x600 + n:
             if self.nmt in (PRE_OPERATIONAL, OPERATIONAL):
                 self._on_sdo(data)
@@ -301,6 +380,7 @@ class Cia402Drive:
                     self._rpdo_latched = {"controlword": cw, "target_torque": torque}
                     self.rpdos += 1
                     self._rpdo_age_s = 0.0
+                    self._rpdo_lost = False
 
     def _on_nmt(self, msg):
         if msg["nmt_node_id"] not in (0, self.node_id):
@@ -413,7 +493,7 @@ class Cia402Drive:
             elif disable_voltage:
                 self.state = SWITCH_ON_DISABLED              # 9
             elif quick_stop:
-                self.state = QUICK_STOP_ACTIVE               # 11
+                self._enter_quick_stop()                     # 11 (then per 605Ah)
         elif s == QUICK_STOP_ACTIVE:
             if enable:
                 self.state = OPERATION_ENABLED               # 16
@@ -421,6 +501,7 @@ class Cia402Drive:
                 self.state = SWITCH_ON_DISABLED              # 12
         if self.state == OPERATION_ENABLED and s != OPERATION_ENABLED:
             self._rpdo_age_s = 0.0
+            self._rpdo_lost = False
 
     # ------------------------------------------------------------------ SDO server (FS §4)
     def _sdo_reply(self, cmd, index, sub, data):
@@ -490,6 +571,10 @@ class Cia402Drive:
                                        0x1A00: (0x6041, 0x6077, 0x6061, 0x6064, 0x606C),
                                        0x1A01: (0x6041, 0x6077, 0x6061, 0x6064, 0x606C)}[index]:
                 return ABORT_NOT_MAPPABLE
+        if index == 0x6007 and not 0 <= value <= 3:
+            return ABORT_RANGE                       # no manufacturer-specific (< 0) reactions
+        if index == 0x605A and not 0 <= value <= 8:
+            return ABORT_RANGE
         if index == 0x6060:
             if value not in (0, 10):
                 return ABORT_RANGE                   # this drive supports CST only

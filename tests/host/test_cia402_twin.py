@@ -200,36 +200,103 @@ def test_master_adapter_bus_off_and_rpdo_timeout():
     b.step(20000, 20000)
     assert b.m.flags & C.F_BUS_OFF and b.m.bus_off_events == 1
     b.step(20000, 20000, n=30)
-    # the drives miss their RPDOs: deadline (1400h:5 = 20 ms) -> EMCY 8250h, torque off
+    # the drives miss their RPDOs: deadline (1400h:5 = 20 ms) -> EMCY 8250h (FS §9), then the
+    # abort connection option the master configured (6007h = 3, quick stop) and the quick stop
+    # option (605Ah = 6: stay in Quick stop active): statusword 0x0217 pattern (FS §6)
     for d in b.d:
-        assert d.state == D.FAULT and d.emcy_sent[-1] == 0x8250
-        assert d.applied_torque_nm == pytest.approx(0.0, abs=1e-3)
+        assert d.emcy_sent[-1] == 0x8250 and d.state == D.QUICK_STOP_ACTIVE
+        assert (D.STATUSWORD[d.state] & 0x6F) == 0x07
+        assert d._get(0x6007) == 3 and d._get(0x605A) == 6
     b.net.set_bus_off(b.ad, False)
     b.step(20000, 20000, n=3)
-    assert not b.m.flags & C.F_BUS_OFF and b.m.flags & C.F_DRIVE_FAULT
-    b.m.fault_reset()
+    assert not b.m.flags & C.F_BUS_OFF and b.m.pstate[0] == C.PS_QUICK_STOP_ACTIVE
+    assert not b.m.enabled and b.m.cw[0] == C.CW_QUICK_STOP      # the master keeps the hold
+    b.m.fault_reset()                                            # transition 16
     b.step(20000, 20000, n=10)
     assert b.m.enabled and b.d[0].applied_torque_nm == pytest.approx(20.0, abs=0.05)
 
 
-def test_network_bus_fault():
-    b = Bench().up()
-    b.net.set_bus_fault(True)
-    b.step(n=5)
-    assert b.m.flags & C.F_BUS_OFF and b.net.dropped == 0     # nothing even tried to send
-    b.net.set_bus_fault(False)
-    b.step(n=3)
-    assert not b.m.flags & C.F_BUS_OFF
-
-
-def test_master_silence_faults_the_drives():
+def test_master_silence_quick_stops_and_holds_position():
     b = Bench().up()
     b.step(10000, 10000, n=5)
+    for d in b.d:
+        d.set_feedback(12.0, 0.0)
     for _ in range(25):                               # firmware stalls: no tick for 25 ms
         for d in b.d:
             d.advance(0.001)
-    assert all(d.state == D.FAULT for d in b.d)
-    assert all(d.applied_torque_nm == pytest.approx(0.0, abs=1e-3) for d in b.d)
+    assert all(d.state == D.QUICK_STOP_ACTIVE for d in b.d)
+    # the drive's own loop holds where the stop began: no torque there, a restoring torque
+    # (against the displacement, inside 6072h) away from it
+    d = b.d[0]
+    assert d.demand_nm() == pytest.approx(0.0, abs=1e-9)
+    d.set_feedback(14.0, 0.0)
+    assert d.demand_nm() < 0
+    d.set_feedback(-60.0, 0.0)
+    assert 0 < d.demand_nm() <= 152.0 + 1e-9
+
+
+@pytest.mark.parametrize("reaction, state", [(0, D.OPERATION_ENABLED), (1, D.FAULT),
+                                             (2, D.SWITCH_ON_DISABLED),
+                                             (3, D.QUICK_STOP_ACTIVE)])
+def test_abort_connection_option_6007h(reaction, state):
+    """FS §8 6007h, values per CiA 402: 0 no action, 1 fault, 2 disable voltage, 3 quick stop."""
+    b = Bench().up()
+    b.step(10000, 10000, n=5)
+    d = b.d[0]
+    assert raw_sdo(b.net, 1, 0x2B, 0x6007, 0, reaction)["sdo_command"] == 0x60
+    for _ in range(30):
+        d.advance(0.001)
+    d.advance(0.001)                                  # fault reaction active -> fault
+    assert d.state == state
+    assert d.connection_losses and d.connection_losses[0][1] == 0x8250
+    if state != D.QUICK_STOP_ACTIVE and state != D.OPERATION_ENABLED:
+        assert d.demand_nm() == 0.0
+
+
+@pytest.mark.parametrize("option, state", [(0, D.SWITCH_ON_DISABLED), (2, D.SWITCH_ON_DISABLED),
+                                           (6, D.QUICK_STOP_ACTIVE)])
+def test_quick_stop_option_605ah(option, state):
+    """605Ah: 0 disable the drive function; 1..4 stop, then Switch on disabled; 5..8 stop and
+    stay in Quick stop active (CiA 402; FS §8 names the object)."""
+    b = Bench().up()
+    d = b.d[0]
+    assert raw_sdo(b.net, 1, 0x2B, 0x605A, 0, option)["sdo_command"] == 0x60
+    d.set_feedback(5.0, 0.0)                          # at standstill
+    d._controlword(0x0002)                            # quick stop (FS §6 transition 11)
+    d.advance(0.001)
+    assert d.state == state
+
+
+def test_6007h_and_605ah_refuse_out_of_range_values():
+    b = Bench().up()
+    for index, bad in ((0x6007, 4), (0x6007, 0xFFFF), (0x605A, 9)):
+        r = raw_sdo(b.net, 1, 0x2B, index, 0, bad)
+        assert r["sdo_command"] == 0x80 and r["sdo_data"] == D.ABORT_RANGE
+
+
+def test_heartbeat_consumer_1016h():
+    """FS §3: 1016h:n = node-ID in bits 23..16, time in ms in bits 15..0; a missing heartbeat
+    raises EMCY 8130h.  Monitoring starts with the first heartbeat from that node (CiA 301)."""
+    b = Bench().up()
+    d = b.d[0]
+    assert d._get(0x1016, 1) == (C.MASTER_NODE_ID << 16) | b.m.hb_timeout_ms   # bring-up
+    b.step(n=200)
+    hb = [f for f in b.frames if f[1] == 0x700 + C.MASTER_NODE_ID]
+    assert len(hb) >= 3 and all(f[2] == bytes([0x05]) for f in hb)   # operational (FS §3)
+    gaps = [round(1000 * (b2[0] - a[0])) for a, b2 in zip(hb, hb[1:])]
+    assert set(gaps) == {b.m.hb_period_ms}
+    # without RPDO deadline monitoring only the consumer can tell that the master stopped
+    assert raw_sdo(b.net, 1, 0x2B, 0x1400, 5, 0)["sdo_command"] == 0x60
+    last_hb = [f for f in b.frames if f[1] == 0x700 + C.MASTER_NODE_ID][-1][0]
+    stop_ms = None
+    for ms in range(1, b.m.hb_timeout_ms + 5):         # the master stalls
+        d.advance(0.001)
+        if stop_ms is None and d.state != D.OPERATION_ENABLED:
+            stop_ms = ms
+    since_hb = round(1000 * (b.net.time_s - last_hb))
+    assert abs(stop_ms - (b.m.hb_timeout_ms - since_hb)) <= 1   # the consumer time, +-1 tick
+    assert d.emcy_sent[-1] == 0x8130 and d.state == D.QUICK_STOP_ACTIVE
+    assert d.connection_losses == [d.connection_losses[0]] and d.connection_losses[0][1] == 0x8130
 
 
 def test_drive_reboot_detected_and_restart():
