@@ -19,6 +19,7 @@ from firmware.control import fsm as F
 from firmware.control import gait
 from firmware.control import spline
 from firmware.control.controller import Controller
+from firmware.control.knee_gate import KneeGate
 from firmware.control.supervisor import Supervisor
 
 # Measurement vector filled by hw.read() (units: docs/architecture.md).
@@ -77,6 +78,8 @@ class Loop:
         self.fsm = F.GaitFSM(self.plans[0])
         self.ctl = Controller()
         self.sup = Supervisor(self.values)
+        self.gate = KneeGate()           # knee unlocks wait for an unloaded leg (knee_gate.py)
+        self.gate.configure(self.values)
         self.meas = array("i", [0] * N_MEAS)
         self.out = array("i", [0] * N_OUT)
         self.ref = array("i", [0, 0])
@@ -101,6 +104,7 @@ class Loop:
         self._sup_post = self.sup.post
         self._sup_gate = self.sup.gate_forward
         self._sup_hold = self.sup.capture_hold
+        self._gate = self.gate.apply
         self._torque = self.ctl.torque
         self._sample = spline.sample
 
@@ -113,9 +117,12 @@ class Loop:
                 self.kp[s * 2 + r] = values[pid] if pid >= 0 else 0
                 pid = P.by_name("kd_%s_%s_nms_per_deg" % (names[s], role))
                 self.kd[s * 2 + r] = values[pid] if pid >= 0 else 0
-        # FAULT: hold where we are with the standing P gains, no derivative kick.
-        self.kp[F.FAULT * 2] = self.kp[F.STANDING * 2]
-        self.kp[F.FAULT * 2 + 1] = self.kp[F.STANDING * 2 + 1]
+        # FAULT: hold the captured posture with the double-stance PD gains (the hold reference
+        # has zero velocity, so D only damps).  The standing P gain (2 N*m/deg, no D) let a
+        # split-stance posture fold in FAULT on the dynamic plant (issue 14, docs/safety.md).
+        for r in range(2):
+            self.kp[F.FAULT * 2 + r] = self.kp[F.DOUBLE_STANCE * 2 + r]
+            self.kd[F.FAULT * 2 + r] = self.kd[F.DOUBLE_STANCE * 2 + r]
 
     def stage_params(self, values):
         """Background: validate, build the inactive plan, switch at the FSM's safe point.
@@ -133,6 +140,7 @@ class Loop:
         self.values = values
         self._gain_tables(values)
         self.sup.set_params(values)
+        self.gate.configure(values)
         self._pending_plan = spare
         self.fsm.set_plan(self.plans[spare])
         return []
@@ -219,7 +227,7 @@ class Loop:
             if state == F.FAULT:
                 ref[0] = sup.hold_ref[leg]
                 ref[1] = 0
-                kd = 0
+                kd = self.kd[k]
             elif n:
                 self._sample(plan.coef, plan.traj[k * 2], n, t, ref)
                 kd = self.kd[k]
@@ -242,6 +250,12 @@ class Loop:
         # supervisor after control: reference continuity, saturation, knee-unlock cross-check
         # (may override O_KNEE_CMD to lock), one-shot cue in O_CUE
         self._sup_post(out, self.ctl.flags, fsm)
+        # knee-unlock gate: an unlock waits for evidence that its leg is unloaded; one that
+        # waited too long stays locked and trips (FAULT holds the double-support posture)
+        self._gate(out, meas, fsm)
+        if self.gate.expired:
+            sup.trip_knee_guard(state, self.gate.expired)
+            self.gate.expired = 0
         self._hw_actuate(out)
 
         # 8. one log record per tick

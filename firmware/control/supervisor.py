@@ -682,6 +682,10 @@ class Supervisor:
                 h = HOLD_MAX_MDEG
             self.hold_ref[leg] = h
 
+    def trip_knee_guard(self, state, legs):
+        """The knee gate (knee_gate.py) gave up waiting for an unloaded leg: T_KNEE_GUARD."""
+        self._raise(T_KNEE_GUARD, state, 0 if legs & 1 else 1, 0)
+
     def post(self, out, ctl_flags, fsm):
         """After the controller, before actuate(): reference continuity, torque saturation, the
         knee-unlock cross-check (overrides out[O_KNEE_CMD]) and the one-shot cue."""

@@ -1,0 +1,212 @@
+# Knee-unlock gate: a clutch is let go only on evidence that its leg carries no weight
+# (issue 14; docs/fsm.md "Unlock gate", docs/safety.md H4).
+#
+# The FSM schedules the swing knee's unlock at the start of first step / single stance and the
+# front knee's at heel strike (docs/fsm.md); the clutch needs 100-200 ms to act (seed Sec. 4.8).
+# If the leg is still loaded when the clutch lets go, the knee buckles under the pilot.  The gate
+# runs after the supervisor (loop step 7) and holds such an unlock back (out[O_KNEE_CMD] bit set
+# = lock) until the sensors show that leg unloaded:
+#
+#   foot height   the lowest point of each foot (heel or toe) relative to the hip, from the hip
+#                 and knee encoders and the torso pitch (planar kinematics, Appendix A lengths):
+#                 a foot LIFT_MM above the other one is in the air, so its leg carries nothing;
+#   load share    with the feet apart, the static share of the weight the leg carries, by the
+#                 lever rule between the two ankles with the body's centre of mass estimated from
+#                 the same angles (Appendix A masses and centres of mass): the unlock waits for a
+#                 share <= SHARE_MAX_PM;
+#   timing        a swing-knee unlock that has waited WAIT_MAX_MS: if the evidence still says
+#                 the leg carries most of the weight (share >= LOADED_PM), the unlock is given
+#                 up: the knee stays locked, the gate reports it (.timeouts, .expired) and the
+#                 loop raises the supervisor's T_KNEE_GUARD trip: FAULT holds the posture with
+#                 both knees locked and both feet still on the ground (the swing never lifted).
+#                 If the evidence is only inconclusive (a share between SHARE_MAX_PM and
+#                 LOADED_PM, e.g. the crutches carry what the lever rule cannot see), the wait
+#                 itself is the evidence: the weight has had WAIT_MAX_MS of double support to
+#                 move (.late).  A front-knee unlock in double stance that finds its leg loaded
+#                 is skipped for that step (the knee stays locked through the weight transfer:
+#                 .skips); its share only grows after heel strike.
+#
+# Sitting down unlocks both loaded knees on purpose (seed Sec. 4.5: the chair takes the pilot);
+# the gate leaves it alone.  Tick side allocation-free, ints only; configure() is background.
+from array import array
+
+from firmware.compat import const
+from firmware.control import fsm as F
+from firmware import fixed as X
+
+LIFT_MM = const(5)          # a foot this much above the other one is off the ground
+SEPARATE_MM = const(80)      # ankles at least this far apart: the lever rule applies
+SHARE_MAX_PM = const(350)    # the leg may be unlocked at this share of the weight, per mille
+WAIT_MAX_MS = const(250)     # a swing unlock decided after this wait
+LOADED_PM = const(600)       # ... given up (trip) if the leg then still carries this share
+
+# Appendix A (seed Table A.1/A.2): mass per mille of the pilot, centre of mass from the proximal
+# joint per mille of the segment (thigh: 1 - 0.567 from the knee; shank 1 - 0.394 from the
+# sole; torso: 0.626 of its 0.470 H above the hip = 0.294 H)
+_M_TORSO = const(678)
+_M_THIGH = const(100)
+_M_SHANK = const(61)
+_C_THIGH = const(433)
+_C_SHANK = const(606)
+_TORSO_COM_PER_H = const(294)
+# the heel behind the ankle, per mille of the foot length (the bench plant's 5 cm of a 22.75 cm
+# foot; a real foot: about a fifth)
+_HEEL_PM = const(220)
+
+_O_KNEE_CMD = const(4)       # firmware/control/loop.py (not imported: the loop imports us)
+_M_HIP_L = const(0)
+_M_KNEE_L = const(2)
+_M_PITCH = const(4)
+
+# sine table, 1 deg steps over 0..90 deg, Q15 (built once at import from the CORDIC kernel)
+_SIN = array("i", [X.sin_q15(d * 1000) for d in range(91)])
+
+
+def sin_q15(mdeg):
+    """sin(mdeg) in Q15 from the 1-degree table with linear interpolation (error < 2e-4)."""
+    a = (mdeg + 180000) % 360000 - 180000
+    neg = 0
+    if a < 0:
+        a = -a
+        neg = 1
+    if a > 90000:
+        a = 180000 - a
+    i = a // 1000
+    if i >= 90:
+        s = _SIN[90]
+    else:
+        s0 = _SIN[i]
+        s = s0 + (_SIN[i + 1] - s0) * (a - i * 1000) // 1000
+    return -s if neg else s
+
+
+def cos_q15(mdeg):
+    return sin_q15(90000 - mdeg)
+
+
+class KneeGate:
+    def __init__(self):
+        # segment lengths, mm (configure())
+        self.thigh_mm = 429
+        self.shank_mm = 499
+        self.foot_mm = 228
+        self.torso_com_mm = 515
+        # per leg: 0 idle, 1 holding an unlock back, 2 released (the plan's unlock passed)
+        self.st = bytearray(2)
+        self.wait_ms = array("i", [0, 0])
+        self.skip = bytearray(2)         # double stance: unlock skipped for this state visit
+        self.prev_state = -1
+        self.expired = 0                 # bit leg: a swing unlock timed out (the loop trips)
+        self.timeouts = 0
+        self.skips = 0
+        self.late = 0
+        self.held_ms = 0                 # ticks an unlock was held back (diagnostics)
+        # kinematics of the last evaluation (mm, x forward, z up, relative to the hip)
+        self.ankle_x = array("i", [0, 0])
+        self.low_z = array("i", [0, 0])
+        self.com_x = 0
+        self.share_pm = array("i", [500, 500])
+        self.lift_mm = array("i", [0, 0])
+
+    def configure(self, values):
+        """Background: segment lengths from the parameter table (Appendix A from height when a
+        measured length is 0; firmware/control/gait.py segment_lengths)."""
+        from firmware.control import gait
+        from firmware import params as P
+
+        foot, shank, thigh = gait.segment_lengths(values)
+        h = P.to_value(P.P_PILOT_HEIGHT_M, values[P.P_PILOT_HEIGHT_M])
+        self.thigh_mm = int(thigh * 1000 + 0.5)
+        self.shank_mm = int(shank * 1000 + 0.5)
+        self.foot_mm = int(foot * 1000 + 0.5)
+        self.torso_com_mm = int(h * _TORSO_COM_PER_H + 0.5)
+
+    def evaluate(self, meas):
+        """Foot heights, centre of mass and load shares from the angles (tick-safe)."""
+        pitch = meas[_M_PITCH]
+        lt = self.thigh_mm
+        ls = self.shank_mm
+        heel = self.foot_mm * _HEEL_PM // 1000
+        toe = self.foot_mm - heel
+        # torso centre of mass ahead of the hip
+        com = _M_TORSO * ((self.torso_com_mm * sin_q15(pitch)) >> 15)
+        for leg in range(2):
+            at = meas[_M_HIP_L + leg] - pitch              # thigh from the vertical, + forward
+            ash = at - meas[_M_KNEE_L + leg]               # shank
+            st = sin_q15(at)
+            ss = sin_q15(ash)
+            kx = (lt * st) >> 15
+            kz = -((lt * cos_q15(at)) >> 15)
+            ax = kx + ((ls * ss) >> 15)
+            az = kz - ((ls * cos_q15(ash)) >> 15)
+            self.ankle_x[leg] = ax
+            # the foot is at right angles to the shank: toe ahead, heel behind
+            tz = az + ((toe * ss) >> 15)
+            hz = az - ((heel * ss) >> 15)
+            self.low_z[leg] = tz if tz < hz else hz
+            com += _M_THIGH * ((lt * _C_THIGH // 1000 * st) >> 15)
+            com += _M_SHANK * (kx + ((ls * _C_SHANK // 1000 * ss) >> 15))
+        self.com_x = com // 1000
+        d = self.ankle_x[0] - self.ankle_x[1]
+        for leg in range(2):
+            other = 1 - leg
+            self.lift_mm[leg] = self.low_z[leg] - self.low_z[other]
+            if d >= SEPARATE_MM or d <= -SEPARATE_MM:
+                # lever rule: this leg's share = distance of the CoM from the other ankle
+                s = (self.com_x - self.ankle_x[other]) * 1000 // (self.ankle_x[leg]
+                                                                  - self.ankle_x[other])
+                self.share_pm[leg] = 0 if s < 0 else (1000 if s > 1000 else s)
+            else:
+                self.share_pm[leg] = 500
+
+    def unloaded(self, leg):
+        return self.lift_mm[leg] >= LIFT_MM or self.share_pm[leg] <= SHARE_MAX_PM
+
+    def apply(self, out, meas, fsm):
+        """After the supervisor's post(): hold back the unlocks the evidence does not allow."""
+        s = fsm.state
+        if s != self.prev_state:
+            self.prev_state = s
+            for leg in range(2):
+                self.st[leg] = 0
+                self.wait_ms[leg] = 0
+                self.skip[leg] = 0
+        if s != F.FIRST_STEP and s != F.SINGLE_STANCE and s != F.DOUBLE_STANCE:
+            return
+        kc = out[_O_KNEE_CMD]
+        if kc & 3 == 3:
+            return                                          # nothing asks to unlock
+        evaluated = 0
+        for leg in range(2):
+            bit = 1 << leg
+            if kc & bit:
+                continue
+            if self.st[leg] == 2:
+                continue                                    # released earlier in this state
+            if self.skip[leg]:
+                kc |= bit
+                continue
+            if not evaluated:
+                self.evaluate(meas)
+                evaluated = 1
+            if self.unloaded(leg):
+                self.st[leg] = 2
+                continue
+            kc |= bit                                       # keep it locked for now
+            self.held_ms += 1
+            if s == F.DOUBLE_STANCE:
+                self.skip[leg] = 1                          # the share only grows: skip
+                self.skips += 1
+                continue
+            self.st[leg] = 1
+            w = self.wait_ms[leg] + 1
+            self.wait_ms[leg] = w
+            if w >= WAIT_MAX_MS:
+                if self.share_pm[leg] < LOADED_PM and self.lift_mm[leg] > -LIFT_MM:
+                    self.st[leg] = 2                        # inconclusive: the wait decides
+                    self.late += 1
+                    kc &= ~bit
+                elif w == WAIT_MAX_MS:
+                    self.timeouts += 1
+                    self.expired |= bit
+        out[_O_KNEE_CMD] = kc
