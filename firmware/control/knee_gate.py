@@ -84,9 +84,29 @@ def cos_q15(mdeg):
     return sin_q15(90000 - mdeg)
 
 
+# plan.gate_mm (derive()): the lengths the gate's kinematics use, mm
+G_THIGH = const(0)
+G_SHANK = const(1)
+G_FOOT = const(2)
+G_TORSO_COM = const(3)
+
+
+def derive(values, plan):
+    """Background (loop.derive_plan): the segment lengths of `values` into plan.gate_mm, so the
+    gate uses the running set's pilot (Appendix A from height when a measured length is 0;
+    gait.segment_lengths)."""
+    from firmware.control import gait
+    from firmware import params as P
+
+    foot, shank, thigh = gait.segment_lengths(values)
+    h = P.to_value(P.P_PILOT_HEIGHT_M, values[P.P_PILOT_HEIGHT_M])
+    plan.gate_mm = array("i", [int(thigh * 1000 + 0.5), int(shank * 1000 + 0.5),
+                               int(foot * 1000 + 0.5), int(h * _TORSO_COM_PER_H + 0.5)])
+
+
 class KneeGate:
     def __init__(self):
-        # segment lengths, mm (configure())
+        # segment lengths, mm (configure(), or the running plan's gate_mm in apply())
         self.thigh_mm = 429
         self.shank_mm = 499
         self.foot_mm = 228
@@ -109,17 +129,18 @@ class KneeGate:
         self.lift_mm = array("i", [0, 0])
 
     def configure(self, values):
-        """Background: segment lengths from the parameter table (Appendix A from height when a
-        measured length is 0; firmware/control/gait.py segment_lengths)."""
-        from firmware.control import gait
-        from firmware import params as P
+        """Background, for use without a plan (tests): the lengths of `values`."""
+        class _P:
+            pass
+        p = _P()
+        derive(values, p)
+        self.use(p.gate_mm)
 
-        foot, shank, thigh = gait.segment_lengths(values)
-        h = P.to_value(P.P_PILOT_HEIGHT_M, values[P.P_PILOT_HEIGHT_M])
-        self.thigh_mm = int(thigh * 1000 + 0.5)
-        self.shank_mm = int(shank * 1000 + 0.5)
-        self.foot_mm = int(foot * 1000 + 0.5)
-        self.torso_com_mm = int(h * _TORSO_COM_PER_H + 0.5)
+    def use(self, g):
+        self.thigh_mm = g[G_THIGH]
+        self.shank_mm = g[G_SHANK]
+        self.foot_mm = g[G_FOOT]
+        self.torso_com_mm = g[G_TORSO_COM]
 
     def evaluate(self, meas):
         """Foot heights, centre of mass and load shares from the angles (tick-safe)."""
@@ -187,6 +208,9 @@ class KneeGate:
                 kc |= bit
                 continue
             if not evaluated:
+                g = fsm.plan.gate_mm if fsm.plan is not None else None
+                if g is not None:
+                    self.use(g)
                 self.evaluate(meas)
                 evaluated = 1
             if self.unloaded(leg):

@@ -16,6 +16,7 @@ class FakeFsm:
     def __init__(self, state, swing=F.LEFT):
         self.state = state
         self.swing = swing
+        self.plan = None
 
 
 def _meas(hip_l, hip_r, knee_l=0, knee_r=0, pitch=0):
