@@ -40,6 +40,7 @@ DEFAULT_RUNS = 50
 STRENGTH_RANGE = (0.85, 1.15)     # x the pilot model's crutch and torso bounds (docs/plant.md)
 PILOT_PERIOD_MS = (2.0, 6.0)      # the pilot law's update period (default 2 ms)
 BMI_RANGE = (19.0, 30.0)          # kg/m^2: the body-mass indices the campaign crosses
+FAULT_WATCH_S = 4.0               # a run in FAULT is watched this long for a fall, then ends
 
 # Campaign targets (issue 14)
 TOE_MIN_M = 0.02
@@ -167,9 +168,17 @@ def run_one(spec, opts):
 
     b.scheduler.after_tick = after
 
+    fault_t = [None]
+
     def stop():
         if b.plant.fallen()[0]:
             return True
+        # a run that ended in FAULT stops FAULT_WATCH_S later (still upright then, or fallen)
+        if b.loop.fsm.state == F.FAULT:
+            if fault_t[0] is None:
+                fault_t[0] = b.t
+            elif b.t >= fault_t[0] + FAULT_WATCH_S:
+                return True
         return runner.done_at is not None and b.t >= runner.done_at + sc.end_after_s
 
     b.run(int(sc.max_s * 1000), stop=stop)
