@@ -48,11 +48,17 @@ TIMINGS = {
     "single_stance": ("single_stance", 150, 3),
     "double_stance": ("double_stance", 30, 3),
     "static_split_stance": ("static_split_stance", 300, 1),
+    "first_step": ("first_step", 300, 0),          # the exaggerated swing, knee unlocked
+    "feet_together": ("feet_together", 300, 1),
+    "sitting_down": ("sitting_down", 400, 1),      # knees unlocked, lowering onto the chair
     "boot": (None, 0, 0),
 }
 
 W = "single_stance"   # the default timing: mid-swing, the most demanding moment
 S2 = ("standing", "single_stance")
+# every state where the pilot is up (issue 14): the faults whose reaction matters most there
+UP = ("standing_up", "standing", "first_step", "static_split_stance", "single_stance",
+      "double_stance", "feet_together", "sitting_down")
 
 # The fault list.  target/set/call/args go through Bench.inject(); `special` names the faults
 # that need a value computed at injection time or a boot-time setup.  expect: "trip" (a T_* bit),
@@ -75,7 +81,7 @@ FAULTS = [
     dict(name="enc_stuck_here", group="encoder", target="enc.hip_l", special="stuck_here",
          expect="trip", timings=S2),
     dict(name="enc_stuck_offset", group="encoder", target="enc.hip_r", special="stuck_offset",
-         expect="trip", timings=S2),
+         expect="trip", timings=UP),
     dict(name="enc_disconnect_high", group="encoder", target="enc.hip_l",
          set={"disconnect": "high"}, expect="trip", timings=S2),
     dict(name="enc_disconnect_low_knee", group="encoder", target="enc.knee_r",
@@ -90,7 +96,7 @@ FAULTS = [
     dict(name="imu_misaligned_fifo", group="imu", target="imu", set={"drop_byte_next": 3},
          expect="warn"),
     dict(name="imu_stall", group="imu", target="imu", set={"stall": True}, expect="trip",
-         timings=S2),
+         timings=UP),
     # --- knee clutch steppers (TMC5130)
     dict(name="knee_stall", group="knee", target="knee.l", set={"stall": True}, expect="trip",
          timings=("single_stance", "double_stance")),
@@ -106,9 +112,9 @@ FAULTS = [
     dict(name="can_tpdo_loss_60pct", group="can", target="drive.r",
          set={"tpdo_loss_rate": 0.6}, expect="warn"),
     dict(name="can_bus_off", group="can", target="can.master", set={"bus_off": True},
-         expect="trip", timings=S2, actuation_lost=True),
+         expect="trip", timings=UP, actuation_lost=True),
     dict(name="drive_emcy_overcurrent", group="can", target="drive.l", call="inject_fault",
-         args=["overcurrent"], expect="trip", timings=S2),
+         args=["overcurrent"], expect="trip", timings=UP),
     dict(name="drive_emcy_overtemp", group="can", target="drive.r", call="inject_fault",
          args=["overtemp"], expect="trip"),
     dict(name="drive_heartbeat_loss", group="can", target="drive.l",
