@@ -181,7 +181,15 @@ class KneeGate:
                 self.share_pm[leg] = 500
 
     def unloaded(self, leg):
+        """Positive evidence that the leg carries (almost) nothing."""
         return self.lift_mm[leg] >= LIFT_MM or self.share_pm[leg] <= SHARE_MAX_PM
+
+    def loaded(self, leg):
+        """Positive evidence that the leg carries most of the weight: the other foot is in the
+        air, or the lever rule puts LOADED_PM or more on it (and this foot is not in the air)."""
+        if self.lift_mm[leg] >= LIFT_MM:
+            return 0
+        return 1 if (self.lift_mm[leg] <= -LIFT_MM or self.share_pm[leg] >= LOADED_PM) else 0
 
     def apply(self, out, meas, fsm):
         """After the supervisor's post(): hold back the unlocks the evidence does not allow."""
@@ -213,7 +221,10 @@ class KneeGate:
                     self.use(g)
                 self.evaluate(meas)
                 evaluated = 1
-            if self.unloaded(leg):
+            if not self.loaded(leg):
+                # no evidence of load (unloaded, or inconclusive: the bench showed the lever rule
+                # reading 340-550 per mille on back legs whose feet carried 0-0.25 BW, the
+                # crutches take the rest): the schedule's unlock goes ahead at its time
                 self.st[leg] = 2
                 continue
             kc |= bit                                       # keep it locked for now
@@ -225,12 +236,7 @@ class KneeGate:
             self.st[leg] = 1
             w = self.wait_ms[leg] + 1
             self.wait_ms[leg] = w
-            if w >= WAIT_MAX_MS:
-                if self.share_pm[leg] < LOADED_PM and self.lift_mm[leg] > -LIFT_MM:
-                    self.st[leg] = 2                        # inconclusive: the wait decides
-                    self.late += 1
-                    kc &= ~bit
-                elif w == WAIT_MAX_MS:
-                    self.timeouts += 1
-                    self.expired |= bit
+            if w == WAIT_MAX_MS:
+                self.timeouts += 1
+                self.expired |= bit
         out[_O_KNEE_CMD] = kc

@@ -87,11 +87,13 @@ def test_lever_rule_shares():
     assert g.share_pm[0] == 500 and g.share_pm[1] == 500
 
 
-def test_single_stance_unlock_waits_for_an_unloaded_back_leg():
+def test_single_stance_unlock_waits_while_the_back_leg_carries_the_weight():
     g = _gate()
     fsm = FakeFsm(F.SINGLE_STANCE, F.RIGHT)       # right = swing = back leg
     out = array("i", [0] * L.N_OUT)
-    loaded = _both_down(g, 20.0, -10000)           # trunk back: the back leg carries the weight
+    loaded = _meas(30000, -15000)                  # the front (left) foot still in the air
+    g.evaluate(loaded)
+    assert g.lift_mm[1] <= -G.LIFT_MM
     unloaded = _both_down(g, 20.0, 15000)          # trunk over the front foot
     for _ in range(10):
         out[L.O_KNEE_CMD] = 1                      # the FSM: left locked, right unlocked
@@ -105,13 +107,13 @@ def test_single_stance_unlock_waits_for_an_unloaded_back_leg():
     assert out[L.O_KNEE_CMD] == 1 and g.expired == 0
 
 
-def test_a_lifted_foot_is_unloaded_evidence():
+def test_a_lifted_foot_is_evidence_both_ways():
     g = _gate()
     fsm = FakeFsm(F.FIRST_STEP, F.LEFT)
     out = array("i", [0] * L.N_OUT)
     out[L.O_KNEE_CMD] = 2                          # left unlocked
-    g.apply(out, _meas(0, 0), fsm)                 # feet together, flat: no evidence
-    assert out[L.O_KNEE_CMD] == 3
+    g.apply(out, _meas(0, 15000), fsm)             # the right foot up: the left carries all
+    assert g.lift_mm[0] <= -G.LIFT_MM and out[L.O_KNEE_CMD] == 3
     out[L.O_KNEE_CMD] = 2
     g.apply(out, _meas(15000, 0), fsm)             # straight left leg flexed 15 deg: heel up
     assert g.lift_mm[0] >= G.LIFT_MM and out[L.O_KNEE_CMD] == 2
@@ -133,7 +135,7 @@ def test_swing_unlock_on_a_leg_that_keeps_the_weight_trips_after_the_wait():
     assert g.timeouts == 1
 
 
-def test_inconclusive_evidence_releases_after_the_wait():
+def test_inconclusive_evidence_does_not_hold_the_unlock():
     g = _gate()
     fsm = FakeFsm(F.SINGLE_STANCE, F.RIGHT)
     out = array("i", [0] * L.N_OUT)
@@ -145,10 +147,9 @@ def test_inconclusive_evidence_releases_after_the_wait():
     m = _meas(20000, -back)
     g.evaluate(m)
     assert abs(g.lift_mm[1]) < G.LIFT_MM and G.SHARE_MAX_PM < g.share_pm[1] < G.LOADED_PM
-    for ms in range(G.WAIT_MAX_MS + 2):
-        out[L.O_KNEE_CMD] = 1
-        g.apply(out, m, fsm)
-    assert out[L.O_KNEE_CMD] == 1 and g.late == 1 and g.expired == 0
+    out[L.O_KNEE_CMD] = 1
+    g.apply(out, m, fsm)
+    assert out[L.O_KNEE_CMD] == 1 and g.expired == 0 and g.held_ms == 0
 
 
 def test_double_stance_front_unlock_skipped_when_loaded_and_sitting_down_untouched():

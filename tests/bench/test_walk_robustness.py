@@ -1,0 +1,60 @@
+"""The walk on the dynamic plant across noise seeds and pilot sizes (issue 14, docs/bench.md §8).
+
+tests/bench/test_default_walk.py checks the whole default scenario on seed 0 against the seed's
+Chapter 6; a pass there can be a property of that seed.  Here the walk scenario
+(hil_bench/scenarios/walk.toml: stand up, first step, 8 steps, feet together, standing) runs on
+two more noise seeds with the default pilot and on a small and a large pilot (the 5th-percentile
+woman's height and the 95th-percentile man's, anthropometry.SIZE_RANGE), four processes in
+parallel (about 1-2 min of wall time on 2 cores).  What must hold on every one: the pilot does not
+fall, and either the walk completes or the firmware stopped it the documented safe way (FAULT
+from the knee gate, docs/fsm.md "Unlock gate").  The campaign-wide targets are
+`make walk-campaign`'s.
+"""
+
+from concurrent.futures import ProcessPoolExecutor
+
+import pytest
+
+from hil_bench import walk_campaign as W
+
+CASES = [
+    {"id": "seed1", "seed": 1, "height_m": 1.75, "mass_kg": 80.7},
+    {"id": "seed2", "seed": 2, "height_m": 1.75, "mass_kg": 80.7},
+    {"id": "small", "seed": 3, "height_m": 1.52, "mass_kg": 50.0},
+    {"id": "large", "seed": 4, "height_m": 1.88, "mass_kg": 95.0},
+]
+
+
+@pytest.fixture(scope="module")
+def runs():
+    specs = [dict(c, step_time_s=1.2, strength=1.0, pilot_period_ms=2.0, params={})
+             for c in CASES]
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        res = list(ex.map(W.run_one, specs, [{}] * len(specs)))
+    return {r["id"]: r for r in res}
+
+
+@pytest.mark.parametrize("case", [c["id"] for c in CASES])
+def test_no_fall_and_a_safe_end(runs, case):
+    r = runs[case]
+    assert not r.get("refused"), r.get("refused")
+    assert not r["fall"], (r["fall_reason"], r["fall_t_s"])
+    if r["final_state"] == "fault":
+        # the documented safe path: the gate kept a loaded knee locked and tripped
+        assert "knee_guard" in r["trips"], r["trips"]
+    else:
+        assert r["final_state"] == "standing" and r["steps"] >= 8, (r["final_state"], r["steps"])
+
+
+@pytest.mark.parametrize("case", [c["id"] for c in CASES])
+def test_standing_is_entered_upright(runs, case):
+    # the stand-up works for every size: at least the first step is taken
+    assert runs[case]["steps"] >= 1
+
+
+@pytest.mark.xfail(strict=False, reason="issue 14 open: a loaded swing-knee release can still "
+                   "happen when the foot-height evidence comes with an inertially loaded knee "
+                   "(docs/bench.md section 8)")
+@pytest.mark.parametrize("case", [c["id"] for c in CASES])
+def test_no_loaded_knee_unlock(runs, case):
+    assert runs[case]["loaded_knee_unlocks"] == []
