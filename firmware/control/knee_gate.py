@@ -5,26 +5,23 @@
 # front knee's at heel strike (docs/fsm.md); the clutch needs 100-200 ms to act (seed Sec. 4.8).
 # If the leg is still loaded when the clutch lets go, the knee buckles under the pilot.  The gate
 # runs after the supervisor (loop step 7) and holds such an unlock back (out[O_KNEE_CMD] bit set
-# = lock) until the sensors show that leg unloaded:
+# = lock) while the sensors show that leg carrying the weight:
 #
 #   foot height   the lowest point of each foot (heel or toe) relative to the hip, from the hip
 #                 and knee encoders and the torso pitch (planar kinematics, Appendix A lengths):
-#                 a foot LIFT_MM above the other one is in the air, so its leg carries nothing;
+#                 a foot LIFT_MM above the other one is in the air, so the other leg carries all;
 #   load share    with the feet apart, the static share of the weight the leg carries, by the
 #                 lever rule between the two ankles with the body's centre of mass estimated from
-#                 the same angles (Appendix A masses and centres of mass): the unlock waits for a
-#                 share <= SHARE_MAX_PM;
-#   timing        a swing-knee unlock that has waited WAIT_MAX_MS: if the evidence still says
-#                 the leg carries most of the weight (share >= LOADED_PM), the unlock is given
-#                 up: the knee stays locked, the gate reports it (.timeouts, .expired) and the
-#                 loop raises the supervisor's T_KNEE_GUARD trip: FAULT holds the posture with
-#                 both knees locked and both feet still on the ground (the swing never lifted).
-#                 If the evidence is only inconclusive (a share between SHARE_MAX_PM and
-#                 LOADED_PM, e.g. the crutches carry what the lever rule cannot see), the wait
-#                 itself is the evidence: the weight has had WAIT_MAX_MS of double support to
-#                 move (.late).  A front-knee unlock in double stance that finds its leg loaded
-#                 is skipped for that step (the knee stays locked through the weight transfer:
-#                 .skips); its share only grows after heel strike.
+#                 the same angles (Appendix A masses and centres of mass): LOADED_PM or more is
+#                 "loaded".  Below that the reading is not trusted as evidence either way (the
+#                 lever rule cannot see the crutches: on the bench back legs with 0-0.25 BW on
+#                 the foot read 340-550 per mille), and the scheduled unlock goes ahead;
+#   timing        a swing-knee unlock held back WAIT_MAX_MS is given up: the knee stays locked,
+#                 the gate reports it (.timeouts, .expired) and the loop raises the supervisor's
+#                 T_KNEE_GUARD trip: FAULT holds the posture with both knees locked and both feet
+#                 still on the ground (the swing never lifted).  A front-knee unlock in double
+#                 stance that finds its leg loaded is skipped for that step (the knee stays locked
+#                 through the weight transfer, extension free: .skips).
 #
 # Sitting down unlocks both loaded knees on purpose (seed Sec. 4.5: the chair takes the pilot);
 # the gate leaves it alone.  Tick side allocation-free, ints only; configure() is background.
@@ -119,7 +116,6 @@ class KneeGate:
         self.expired = 0                 # bit leg: a swing unlock timed out (the loop trips)
         self.timeouts = 0
         self.skips = 0
-        self.late = 0
         self.held_ms = 0                 # ticks an unlock was held back (diagnostics)
         # kinematics of the last evaluation (mm, x forward, z up, relative to the hip)
         self.ankle_x = array("i", [0, 0])
