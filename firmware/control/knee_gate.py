@@ -16,7 +16,8 @@
 #                 "loaded".  Below that the reading is not trusted as evidence either way (the
 #                 lever rule cannot see the crutches: on the bench back legs with 0-0.25 BW on
 #                 the foot read 340-550 per mille), and the scheduled unlock goes ahead;
-#   timing        a swing-knee unlock held back WAIT_MAX_MS is given up: the knee stays locked,
+#   timing        a swing-knee unlock held back WAIT_MAX_MS (a swing leg counts as loaded at
+#                 SWING_LOADED_PM or with the other foot in the air) is given up: the knee stays locked,
 #                 the gate reports it (.timeouts, .expired) and the loop raises the supervisor's
 #                 T_KNEE_GUARD trip: FAULT holds the posture with both knees locked and both feet
 #                 still on the ground (the swing never lifted).  A front-knee unlock in double
@@ -34,8 +35,9 @@ from firmware import fixed as X
 LIFT_MM = const(5)          # a foot this much above the other one is off the ground
 SEPARATE_MM = const(80)      # ankles at least this far apart: the lever rule applies
 SHARE_MAX_PM = const(350)    # the leg may be unlocked at this share of the weight, per mille
-WAIT_MAX_MS = const(250)     # a swing unlock decided after this wait
-LOADED_PM = const(600)       # ... given up (trip) if the leg then still carries this share
+WAIT_MAX_MS = const(100)     # a swing unlock held back this long is given up (trip)
+LOADED_PM = const(600)       # double stance: a front leg with this share keeps its knee locked
+SWING_LOADED_PM = const(800) # first step / single stance: a swing leg with this share is held
 
 # Appendix A (seed Table A.1/A.2): mass per mille of the pilot, centre of mass from the proximal
 # joint per mille of the segment (thigh: 1 - 0.567 from the knee; shank 1 - 0.394 from the
@@ -180,12 +182,12 @@ class KneeGate:
         """Positive evidence that the leg carries (almost) nothing."""
         return self.lift_mm[leg] >= LIFT_MM or self.share_pm[leg] <= SHARE_MAX_PM
 
-    def loaded(self, leg):
+    def loaded(self, leg, share):
         """Positive evidence that the leg carries most of the weight: the other foot is in the
-        air, or the lever rule puts LOADED_PM or more on it (and this foot is not in the air)."""
+        air, or the lever rule puts `share` per mille or more on it (this foot not in the air)."""
         if self.lift_mm[leg] >= LIFT_MM:
             return 0
-        return 1 if (self.lift_mm[leg] <= -LIFT_MM or self.share_pm[leg] >= LOADED_PM) else 0
+        return 1 if (self.lift_mm[leg] <= -LIFT_MM or self.share_pm[leg] >= share) else 0
 
     def apply(self, out, meas, fsm):
         """After the supervisor's post(): hold back the unlocks the evidence does not allow."""
@@ -217,7 +219,7 @@ class KneeGate:
                     self.use(g)
                 self.evaluate(meas)
                 evaluated = 1
-            if not self.loaded(leg):
+            if not self.loaded(leg, LOADED_PM if s == F.DOUBLE_STANCE else SWING_LOADED_PM):
                 # no evidence of load (unloaded, or inconclusive: the bench showed the lever rule
                 # reading 340-550 per mille on back legs whose feet carried 0-0.25 BW, the
                 # crutches take the rest): the schedule's unlock goes ahead at its time
