@@ -115,6 +115,11 @@ class KneeGate:
         self.wait_ms = array("i", [0, 0])
         self.skip = bytearray(2)         # double stance: unlock skipped for this state visit
         self.prev_state = -1
+        # double stance: skip a loaded front knee's unlock.  Off: on the bench a double stance
+        # with the front knee kept locked left the next swing short (swing knee peak 6 deg,
+        # heel strike 1.7 m/s on the default walk); the seed's loading-response unlock stays
+        # ungated until the references hold the chain (docs/gait.md s.12)
+        self.gate_double = 0
         self.expired = 0                 # bit leg: a swing unlock timed out (the loop trips)
         self.timeouts = 0
         self.skips = 0
@@ -198,7 +203,8 @@ class KneeGate:
                 self.st[leg] = 0
                 self.wait_ms[leg] = 0
                 self.skip[leg] = 0
-        if s != F.FIRST_STEP and s != F.SINGLE_STANCE and s != F.DOUBLE_STANCE:
+        if s != F.FIRST_STEP and s != F.SINGLE_STANCE and not (s == F.DOUBLE_STANCE
+                                                                and self.gate_double):
             return
         kc = out[_O_KNEE_CMD]
         if kc & 3 == 3:

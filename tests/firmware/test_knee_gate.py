@@ -156,6 +156,10 @@ def test_double_stance_front_unlock_skipped_when_loaded_and_sitting_down_untouch
     g = _gate()
     fsm = FakeFsm(F.DOUBLE_STANCE, F.LEFT)         # left = front leg
     out = array("i", [0] * L.N_OUT)
+    out[L.O_KNEE_CMD] = 2
+    g.apply(out, _both_down(g, 20.0, 15000), fsm)
+    assert out[L.O_KNEE_CMD] == 2                  # off by default (docs/fsm.md)
+    g.gate_double = 1
     front_loaded = _both_down(g, 20.0, 15000)      # trunk over the front foot
     g.evaluate(front_loaded)
     assert g.share_pm[0] > G.SHARE_MAX_PM and abs(g.lift_mm[0]) < G.LIFT_MM
