@@ -58,3 +58,26 @@ def test_standing_is_entered_upright(runs, case):
 @pytest.mark.parametrize("case", [c["id"] for c in CASES])
 def test_no_loaded_knee_unlock(runs, case):
     assert runs[case]["loaded_knee_unlocks"] == []
+
+
+def test_campaign_runs_cover_the_ranges_evenly():
+    # Latin hypercube: each 1/n slice of height and step time holds exactly one run; every run
+    # is inside Table 4.2's step-time range and the 5th-95th percentile sizes; deterministic
+    from firmware import params as P
+    from hil_bench.plant import anthropometry as A
+
+    n = 50
+    runs = W.build_runs(n, seed=7)
+    assert runs == W.build_runs(n, seed=7) and len({r["seed"] for r in runs}) == n
+    lo, hi = A.SIZE_RANGE["height_m"]
+    slices = sorted(int((r["height_m"] - lo) / (hi - lo) * n) for r in runs)
+    # heights are rounded to the mm: a run on a slice boundary may land one slice over
+    assert max(abs(a - b) for a, b in zip(slices, range(n))) <= 1
+    row = P.TABLE[P.P_STEP_TIME_S]
+    for r in runs:
+        assert row[4] / row[3] <= r["step_time_s"] <= row[5] / row[3]
+        assert A.SIZE_RANGE["mass_kg"][0] <= r["mass_kg"] <= A.SIZE_RANGE["mass_kg"][1]
+        assert W.STRENGTH_RANGE[0] <= r["strength"] <= W.STRENGTH_RANGE[1]
+        assert not W.run_values(r)[1]                # every sampled pilot is accepted
+    corners = W.corner_runs()
+    assert len(corners) == 16 and all(not W.run_values(c)[1] for c in corners)
