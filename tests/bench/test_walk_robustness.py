@@ -80,4 +80,8 @@ def test_campaign_runs_cover_the_ranges_evenly():
         assert W.STRENGTH_RANGE[0] <= r["strength"] <= W.STRENGTH_RANGE[1]
         assert not W.run_values(r)[1]                # every sampled pilot is accepted
     corners = W.corner_runs()
-    assert len(corners) == 16 and all(not W.run_values(c)[1] for c in corners)
+    # the table's own cross-check already refuses the 5 % double-stance corners (double stance
+    # must outlast the clutch's lock lead, docs/parameters.md): the campaign reports them refused
+    refused = [c for c in corners if W.run_values(c)[1]]
+    assert len(corners) == 16 and refused
+    assert all(c["params"]["double_stance_pct"] == 5.0 for c in refused)
