@@ -9,7 +9,7 @@
 #
 #   foot height   the lowest point of each foot (heel or toe) relative to the hip, from the hip
 #                 and knee encoders and the torso pitch (planar kinematics, Appendix A lengths):
-#                 a foot LIFT_MM above the other one is in the air, so the other leg carries all;
+#                 a foot LIFT_MM above the other one is in the air, so its own leg is unloaded;
 #   load share    with the feet apart, the static share of the weight the leg carries, by the
 #                 lever rule between the two ankles with the body's centre of mass estimated from
 #                 the same angles (Appendix A masses and centres of mass): LOADED_PM or more is
@@ -17,7 +17,7 @@
 #                 lever rule cannot see the crutches: on the bench back legs with 0-0.25 BW on
 #                 the foot read 340-550 per mille), and the scheduled unlock goes ahead;
 #   timing        a swing-knee unlock held back WAIT_MAX_MS (a swing leg counts as loaded at
-#                 SWING_LOADED_PM or with the other foot in the air) is given up: the knee stays locked,
+#                 SWING_LOADED_PM) is given up: the knee stays locked,
 #                 the gate reports it (.timeouts, .expired) and the loop raises the supervisor's
 #                 T_KNEE_GUARD trip: FAULT holds the posture with both knees locked and both feet
 #                 still on the ground (the swing never lifted).  A front-knee unlock in double
@@ -188,11 +188,13 @@ class KneeGate:
         return self.lift_mm[leg] >= LIFT_MM or self.share_pm[leg] <= SHARE_MAX_PM
 
     def loaded(self, leg, share):
-        """Positive evidence that the leg carries most of the weight: the other foot is in the
-        air, or the lever rule puts `share` per mille or more on it (this foot not in the air)."""
+        """Positive evidence that the leg carries most of the weight: the lever rule puts `share`
+        per mille or more on it and its own foot is not in the air.  (The other foot's height
+        alone is not used: a kinematic stand-in plant without a closed chain, the bench's ideal
+        plant, shows the front foot 'lifted' in every split stance.)"""
         if self.lift_mm[leg] >= LIFT_MM:
             return 0
-        return 1 if (self.lift_mm[leg] <= -LIFT_MM or self.share_pm[leg] >= share) else 0
+        return 1 if self.share_pm[leg] >= share else 0
 
     def apply(self, out, meas, fsm):
         """After the supervisor's post(): hold back the unlocks the evidence does not allow."""

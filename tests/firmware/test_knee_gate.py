@@ -91,9 +91,9 @@ def test_single_stance_unlock_waits_while_the_back_leg_carries_the_weight():
     g = _gate()
     fsm = FakeFsm(F.SINGLE_STANCE, F.RIGHT)       # right = swing = back leg
     out = array("i", [0] * L.N_OUT)
-    loaded = _meas(30000, -15000)                  # the front (left) foot still in the air
+    loaded = _meas(10000, -25000, 0, 0, -20000)    # trunk far back over the back (right) foot
     g.evaluate(loaded)
-    assert g.lift_mm[1] <= -G.LIFT_MM
+    assert g.share_pm[1] >= G.SWING_LOADED_PM and g.lift_mm[1] < G.LIFT_MM
     unloaded = _both_down(g, 20.0, 15000)          # trunk over the front foot
     for _ in range(10):
         out[L.O_KNEE_CMD] = 1                      # the FSM: left locked, right unlocked
@@ -107,13 +107,13 @@ def test_single_stance_unlock_waits_while_the_back_leg_carries_the_weight():
     assert out[L.O_KNEE_CMD] == 1 and g.expired == 0
 
 
-def test_a_lifted_foot_is_evidence_both_ways():
+def test_a_lifted_foot_is_unloaded_evidence():
     g = _gate()
     fsm = FakeFsm(F.FIRST_STEP, F.LEFT)
     out = array("i", [0] * L.N_OUT)
     out[L.O_KNEE_CMD] = 2                          # left unlocked
-    g.apply(out, _meas(0, 15000), fsm)             # the right foot up: the left carries all
-    assert g.lift_mm[0] <= -G.LIFT_MM and out[L.O_KNEE_CMD] == 3
+    g.apply(out, _meas(-15000, 10000, 0, 0, -20000), fsm)   # the left carries the weight
+    assert out[L.O_KNEE_CMD] == 3
     out[L.O_KNEE_CMD] = 2
     g.apply(out, _meas(15000, 0), fsm)             # straight left leg flexed 15 deg: heel up
     assert g.lift_mm[0] >= G.LIFT_MM and out[L.O_KNEE_CMD] == 2
@@ -123,10 +123,10 @@ def test_swing_unlock_on_a_leg_that_keeps_the_weight_trips_after_the_wait():
     g = _gate()
     fsm = FakeFsm(F.SINGLE_STANCE, F.LEFT)         # left = swing, but it carries the weight
     out = array("i", [0] * L.N_OUT)
-    # left = back leg on the floor, the right (stance) foot still in the air: all the weight
-    heavy = _meas(-15000, 30000)
+    # left = back leg, the trunk far back over it: it carries the weight
+    heavy = _meas(-25000, 10000, 0, 0, -20000)
     g.evaluate(heavy)
-    assert g.lift_mm[0] <= -G.LIFT_MM
+    assert g.share_pm[0] >= G.SWING_LOADED_PM
     for ms in range(G.WAIT_MAX_MS + 5):
         out[L.O_KNEE_CMD] = 2
         g.apply(out, heavy, fsm)
