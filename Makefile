@@ -11,8 +11,8 @@ NODE ?= node
 MPY_WASM := $(NODE) tools/mpy_wasm.mjs
 ARGS ?=
 
-.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign push-campaign fuzz \
-	gait-optimize gait-reproduce clean mcu-setup mcu-bench
+.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign walk-campaign \
+	push-campaign fuzz gait-optimize gait-reproduce clean mcu-setup mcu-bench
 
 setup: $(VENV)/.stamp $(WASM_DIR)/.stamp
 
@@ -70,6 +70,12 @@ mcu-bench: mcu-setup
 # scenario, local processes (ARGS="--jobs 4", "--dask local", "--plant dynamic", ...)
 campaign: setup
 	$(PY) -m hil_bench.campaign $(ARGS)
+
+# Walk campaign (docs/bench.md s.8): Monte Carlo of the fault-free walk on the dynamic plant across
+# noise seeds, pilot sizes, step times and pilot-model strength/timing; out/walk_campaign/
+# (ARGS="--runs 20", "--corners", "--dask local", "--params FILE", ...)
+walk-campaign: setup
+	$(PY) -m hil_bench.walk_campaign $(ARGS)
 
 # Parameter pushes (docs/fsm.md "When a new parameter set takes effect"): a valid push in each of
 # the twelve states and at 10/50/90 % of the stepping states, invalid and unsigned pushes, on the

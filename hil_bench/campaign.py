@@ -18,7 +18,7 @@ firmware did:
   fall          the plant's fall detector; "caused" only if the fault-free run did not fall by
                 the same time
   loaded knee   clutch releases while the knee carried > 25 % body weight after the injection,
-                beyond those of the fault-free run in the same time window (hil_bench/run.py)
+                beyond those of the fault-free run in the same time window (hil_bench/metrics.py)
   log           records on the card + records counted lost + records still in RAM = ticks
                 ("unaccounted" must be 0)
   params        boot cases: the slot / defaults the firmware loaded, and whether a damaged set
@@ -48,11 +48,17 @@ TIMINGS = {
     "single_stance": ("single_stance", 150, 3),
     "double_stance": ("double_stance", 30, 3),
     "static_split_stance": ("static_split_stance", 300, 1),
+    "first_step": ("first_step", 300, 0),          # the exaggerated swing, knee unlocked
+    "feet_together": ("feet_together", 300, 1),
+    "sitting_down": ("sitting_down", 400, 1),      # knees unlocked, lowering onto the chair
     "boot": (None, 0, 0),
 }
 
 W = "single_stance"   # the default timing: mid-swing, the most demanding moment
 S2 = ("standing", "single_stance")
+# every state where the pilot is up (issue 14): the faults whose reaction matters most there
+UP = ("standing_up", "standing", "first_step", "static_split_stance", "single_stance",
+      "double_stance", "feet_together", "sitting_down")
 
 # The fault list.  target/set/call/args go through Bench.inject(); `special` names the faults
 # that need a value computed at injection time or a boot-time setup.  expect: "trip" (a T_* bit),
@@ -75,7 +81,7 @@ FAULTS = [
     dict(name="enc_stuck_here", group="encoder", target="enc.hip_l", special="stuck_here",
          expect="trip", timings=S2),
     dict(name="enc_stuck_offset", group="encoder", target="enc.hip_r", special="stuck_offset",
-         expect="trip", timings=S2),
+         expect="trip", timings=UP),
     dict(name="enc_disconnect_high", group="encoder", target="enc.hip_l",
          set={"disconnect": "high"}, expect="trip", timings=S2),
     dict(name="enc_disconnect_low_knee", group="encoder", target="enc.knee_r",
@@ -90,7 +96,7 @@ FAULTS = [
     dict(name="imu_misaligned_fifo", group="imu", target="imu", set={"drop_byte_next": 3},
          expect="warn"),
     dict(name="imu_stall", group="imu", target="imu", set={"stall": True}, expect="trip",
-         timings=S2),
+         timings=UP),
     # --- knee clutch steppers (TMC5130)
     dict(name="knee_stall", group="knee", target="knee.l", set={"stall": True}, expect="trip",
          timings=("single_stance", "double_stance")),
@@ -106,9 +112,9 @@ FAULTS = [
     dict(name="can_tpdo_loss_60pct", group="can", target="drive.r",
          set={"tpdo_loss_rate": 0.6}, expect="warn"),
     dict(name="can_bus_off", group="can", target="can.master", set={"bus_off": True},
-         expect="trip", timings=S2, actuation_lost=True),
+         expect="trip", timings=UP, actuation_lost=True),
     dict(name="drive_emcy_overcurrent", group="can", target="drive.l", call="inject_fault",
-         args=["overcurrent"], expect="trip", timings=S2),
+         args=["overcurrent"], expect="trip", timings=UP),
     dict(name="drive_emcy_overtemp", group="can", target="drive.r", call="inject_fault",
          args=["overtemp"], expect="trip"),
     dict(name="drive_heartbeat_loss", group="can", target="drive.l",
@@ -359,9 +365,10 @@ class _Ctx:
 
     def __init__(self, case, opts):
         from firmware import params as P
-        from hil_bench import run as R
         from hil_bench import scenario as S
         from hil_bench.bench import Bench
+        from hil_bench.metrics import Metrics
+        from hil_bench.plant.pilot_intent import PilotBehaviour
 
         self.t_wall = time.time()
         self.opts = opts
@@ -378,23 +385,17 @@ class _Ctx:
         self.b = b = Bench(plant=opts.get("plant") or "ideal", seed=int(opts.get("seed", 0)),
                            values=vals, **boot_kw)
         self.runner = runner = S.Runner(sc, b)
-        self.metrics = metrics = R.Metrics(b, int(sc.max_s * 1000) + 10)
+        self.metrics = metrics = Metrics(b, int(sc.max_s * 1000) + 10)
         self.watch = watch = _Watch(b, case, self.window)
         if case is not None and case["timing"] == "boot":
             watch.injected_at = 0.0
             watch.inj_tick = 0
             watch.inj_state = "boot"
-        pilot = getattr(b.plant, "pilot", None)
-        if pilot is not None:
-            pilot.intent = "stay"
-        n_fired = [0]
-        intent = getattr(R, "pilot_intent", None)   # the dynamic plant's pilot model
+        pilot = PilotBehaviour(b.plant, runner)   # the dynamic plant's pilot model
 
         def after():
             runner.after_tick()
-            if pilot is not None and intent is not None and len(runner.log) != n_fired[0]:
-                n_fired[0] = len(runner.log)
-                pilot.intent = intent(runner.log[-1], pilot.intent)
+            pilot.after_tick()
             metrics.after_tick()
             watch.after_tick()
 
@@ -503,10 +504,7 @@ def _result(ctx, case):
     t_end = b.t                      # before the drain below moves the card's clock on
     # drain the log as run.py does, then account for every record
     sd = b.hw.sd
-    for _ in range(200):
-        if sd.close() == 0:
-            break
-        b.t += 0.01
+    b.drain_log()
     from firmware.drivers import sdlog as SDL
 
     off = getattr(SDL, "_OFF_COUNT", 12)     # record count in a block header (sdlog.md)

@@ -80,6 +80,7 @@ class GaitPlan:
         self.values = None
         self.seq = 0
         self.crc = 0
+        self.gate_mm = None      # knee-unlock gate lengths (knee_gate.derive, loop.derive_plan)
         self.valid = 0
         for i in range(n2):
             self.knee_default[i] = 1

@@ -18,7 +18,9 @@ from firmware import params as P
 from firmware.control import fsm as F
 from firmware.control import gait
 from firmware.control import spline
+from firmware.control import knee_gate
 from firmware.control.controller import Controller
+from firmware.control.knee_gate import KneeGate
 from firmware.control.supervisor import Supervisor
 from firmware.drivers.feedback import CUE_REJECTED
 
@@ -83,6 +85,7 @@ def derive_plan(values, seq, plan):
     Raises ValueError (the set cannot run) before touching the gains or the set fields."""
     gait.build(values, plan)
     gain_tables(values, plan.kp, plan.kd)
+    knee_gate.derive(values, plan)
     plan.lock_timeout_ms = values[P.P_KNEE_LOCK_TIMEOUT_MS]
     plan.values = array("i", values)
     plan.seq = seq & 0xFFFF
@@ -98,11 +101,12 @@ def gain_tables(values, kp, kd):
             kp[s * 2 + r] = values[pid] if pid >= 0 else 0
             pid = P.by_name("kd_%s_%s_nms_per_deg" % (names[s], role))
             kd[s * 2 + r] = values[pid] if pid >= 0 else 0
-    # FAULT: hold where we are with the standing P gains, no derivative kick.
-    kp[F.FAULT * 2] = kp[F.STANDING * 2]
-    kp[F.FAULT * 2 + 1] = kp[F.STANDING * 2 + 1]
-    kd[F.FAULT * 2] = 0
-    kd[F.FAULT * 2 + 1] = 0
+    # FAULT: hold the captured posture with the double-stance PD gains (the hold reference has
+    # zero velocity, so D only damps).  The standing P gain (2 N*m/deg, no D) let a split-stance
+    # posture fold in FAULT on the dynamic plant (issue 14, docs/safety.md).
+    for r in range(2):
+        kp[F.FAULT * 2 + r] = kp[F.DOUBLE_STANCE * 2 + r]
+        kd[F.FAULT * 2 + r] = kd[F.DOUBLE_STANCE * 2 + r]
 
 
 class Loop:
@@ -127,6 +131,7 @@ class Loop:
         self.fsm = F.GaitFSM(self.plans[0])
         self.ctl = Controller()
         self.sup = Supervisor()
+        self.gate = KneeGate()           # knee unlocks wait for an unloaded leg (knee_gate.py)
         self.meas = array("i", [0] * N_MEAS)
         self.out = array("i", [0] * N_OUT)
         self.ref = array("i", [0, 0])
@@ -154,6 +159,7 @@ class Loop:
         self._sup_gate = self.sup.gate_forward
         self._sup_hold = self.sup.capture_hold
         self._torque = self.ctl.torque
+        self._gate = self.gate.apply
         self._sample = spline.sample
 
     # ------------------------------------------------------------------ background
@@ -338,7 +344,7 @@ class Loop:
             if state == F.FAULT:
                 ref[0] = sup.hold_ref[leg]
                 ref[1] = 0
-                kd = 0
+                kd = plan.kd[k]
             elif n:
                 self._sample(plan.coef, plan.traj[k * 2], n, t, ref)
                 kd = plan.kd[k]
@@ -363,6 +369,12 @@ class Loop:
         # supervisor after control: reference continuity, saturation, knee-unlock cross-check
         # (may override O_KNEE_CMD to lock), one-shot cue in O_CUE
         self._sup_post(out, self.ctl.flags, fsm)
+        # knee-unlock gate: an unlock waits for evidence that its leg is unloaded; one that
+        # waited too long stays locked and trips (FAULT holds the double-support posture)
+        self._gate(out, meas, fsm)
+        if self.gate.expired:
+            sup.trip_knee_guard(state, self.gate.expired)
+            self.gate.expired = 0
         self._hw_actuate(out)
         self._ref_valid = 1
 
