@@ -735,52 +735,13 @@ def plan_tasks(cases, jobs):
     return tasks
 
 
-def _run_local(tasks, opts, jobs, progress):
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    out = []
-    with ProcessPoolExecutor(max_workers=jobs) as ex:
-        futs = [ex.submit(run_task, t, opts) for t in tasks]
-        for fut in as_completed(futs):
-            for r in fut.result():
-                out.append(r)
-                progress(r, len(out))
-    return out
-
-
-def _run_dask(tasks, opts, address, jobs, progress):
-    from dask.distributed import Client, LocalCluster, as_completed
-
-    cluster = None
-    if address == "local":
-        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
-        client = Client(cluster)
-    else:
-        client = Client(address)
-    out = []
-    try:
-        futs = client.map(run_task, tasks, opts=opts, pure=False)
-        for fut in as_completed(futs):
-            for r in fut.result():
-                out.append(r)
-                progress(r, len(out))
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-    return out
-
-
 def run_campaign(cases, opts, jobs=None, dask=None, progress=None):
     """Run the fault-free reference and every case; returns (baseline, results, checks)."""
     jobs = jobs or os.cpu_count() or 1
     progress = progress or (lambda r, i: None)
     tasks = plan_tasks(cases, jobs)
-    if dask:
-        got = _run_dask(tasks, opts, dask, jobs, progress)
-    else:
-        got = _run_local(tasks, opts, jobs, progress)
+    from hil_bench.executors import run_all
+    got = run_all(run_task, tasks, opts, jobs, dask, progress, flatten=True)
     by_id = {r["id"]: r for r in got}
     baseline = by_id["fault-free"]
     results = [by_id[c["id"]] for c in cases]

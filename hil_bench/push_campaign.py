@@ -1,7 +1,7 @@
 """Parameter-push campaign (issue 11, docs/fsm.md "When a new parameter set takes effect").
 
-    python -m hil_bench.push_campaign [--plant dynamic|ideal] [--jobs N] [--seed N] [--out DIR]
-                                      [--only NAME]
+    python -m hil_bench.push_campaign [--plant dynamic|ideal] [--jobs N | --dask ADDR|local]
+                                      [--seed N] [--out DIR] [--only NAME]
 
 The default walking scenario, played once per case.  Each case pushes one parameter set over
 the app channel at one moment: in each of the twelve states (first occurrence), and in the
@@ -221,6 +221,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N")
     p.add_argument("--only", default=None, metavar="TEXT", help="cases whose id contains TEXT")
+    p.add_argument("--dask", default=None, metavar="ADDRESS",
+                   help="run on a Dask cluster (tcp://host:8786, or 'local')")
     p.add_argument("--out", default="out/push_campaign", metavar="DIR")
     args = p.parse_args(argv)
     if args.jobs < 1:
@@ -234,16 +236,13 @@ def main(argv=None):
     t0 = time.time()
     print("push campaign: %d cases, %s plant, %d processes" % (len(cases), args.plant, args.jobs),
           file=sys.stderr)
-    results = []
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
-        futs = {ex.submit(run_case, c, opts): c for c in cases}
-        for fut in as_completed(futs):
-            r = fut.result()
-            results.append(r)
-            print("  [%d/%d] %-28s %s" % (len(results), len(cases), r["id"],
-                                          "ok" if r["ok"] else "; ".join(r["problems"])),
-                  file=sys.stderr)
+    from hil_bench.executors import run_all
+
+    def progress(r, i):
+        print("  [%d/%d] %-28s %s" % (i, len(cases), r["id"],
+                                      "ok" if r["ok"] else "; ".join(r["problems"])),
+              file=sys.stderr)
+    results = run_all(run_case, cases, opts, args.jobs, args.dask, progress)
     order = {c["id"]: i for i, c in enumerate(cases)}
     results.sort(key=lambda r: order[r["id"]])
     meta = {"n": len(cases), "plant": args.plant, "seed": args.seed, "jobs": args.jobs,

@@ -311,50 +311,14 @@ def markdown(results, checks, classes, meta):
     return "\n".join(lines) + "\n"
 
 
-# ===================================================================================== executors
-def _run_local(specs, opts, jobs, progress):
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    out = []
-    with ProcessPoolExecutor(max_workers=jobs) as ex:
-        futs = [ex.submit(run_one, s, opts) for s in specs]
-        for fut in as_completed(futs):
-            out.append(fut.result())
-            progress(out[-1], len(out))
-    return out
-
-
-def _run_dask(specs, opts, address, jobs, progress):
-    from dask.distributed import Client, LocalCluster, as_completed
-
-    cluster = None
-    if address == "local":
-        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
-        client = Client(cluster)
-    else:
-        client = Client(address)
-    out = []
-    try:
-        futs = client.map(run_one, specs, opts=opts, pure=False)
-        for fut in as_completed(futs):
-            out.append(fut.result())
-            progress(out[-1], len(out))
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-    return out
-
-
 def run_campaign(specs, opts, jobs=None, dask=None, progress=None):
     """Every run, in parallel; returns (results in spec order, checks, classes)."""
     jobs = jobs or os.cpu_count() or 1
     progress = progress or (lambda r, i: None)
     # longest first: slow steps and large pilots take longer
     order = sorted(specs, key=lambda s: -s["step_time_s"])
-    got = (_run_dask(order, opts, dask, jobs, progress) if dask
-           else _run_local(order, opts, jobs, progress))
+    from hil_bench.executors import run_all
+    got = run_all(run_one, order, opts, jobs, dask, progress)
     by_id = {r["id"]: r for r in got}
     results = [by_id[s["id"]] for s in specs]
     checks, classes = evaluate(results)
