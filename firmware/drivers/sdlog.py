@@ -292,8 +292,8 @@ class SdLog:
             return 0
 
     def log_params(self, param_seq, table_crc, values, tick):
-        """Background: queue a parameter-dump block (KIND_PARAMS) for the set that is running
-        from now on; background() writes it before the next ring block.  Returns 0 (nothing
+        """Background: queue a parameter-dump block (KIND_PARAMS) for the set that has just
+        started to run; background() writes it before the next ring block.  Returns 0 (nothing
         queued) while the previous dump is still waiting or the log has stopped."""
         if self.params_pending or self.stopped:
             return 0
