@@ -91,7 +91,6 @@ class _Pusher:
         self.commit = None          # (t_s, state name) when running_seq changed after the push
         self.fault_at = None
         self.seq0 = None
-        self.replies = []
         self.rec = None             # the bench client's record of the push (hil_bench/app_client)
 
     def __call__(self, b):
@@ -113,7 +112,6 @@ class _Pusher:
                 due = fsm.t_ms >= int(c["phase"] * fsm.plan.duration_ms[fsm.state])
             if due:
                 self.seq0 = loop.running_seq
-                self.values0 = list(loop.running_values)
                 self._send(b)
                 self.fired_at = round(b.t, 3)
                 self.fired_state = name
