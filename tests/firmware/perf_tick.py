@@ -21,6 +21,12 @@
 #
 # A last argument "plain" runs with the viper kernels switched off (firmware/kernels.py): the
 # plain twins only, as on the WebAssembly port, so the kernels' gain is measured in one run.
+#
+# "short" (after MODE [REPEATS]) is the measurement path for one change at a time on the
+# emulated MCU (a few minutes instead of ~19): SHORT_SESSION below (seated -> bent -> standing
+# -> first step -> 3 continuous steps -> split stance, about 9 000 ticks: chair, transition,
+# static and walking ticks, IMU packets, clutch moves), drivers stack only, no loopback run.
+#   python -m hil_bench.mcu run PYBV11-3M tests.firmware.perf_tick ticks 1 short
 import sys
 import gc
 from array import array
@@ -43,6 +49,9 @@ from firmware import params as P
 from firmware.control import gait
 from hil_bench.stand_ins.stub_hw import StubSession
 from hil_bench.stand_ins.session import Session
+from hil_bench.stand_ins.scripted_pilot import DEFAULT_SESSION, ANY
+from firmware.control import fsm as F
+from firmware.control.loop import EV_FWD_PRESS, EV_FWD_RELEASE
 
 try:
     import micropython
@@ -58,6 +67,25 @@ except (ImportError, AttributeError):
 
 MAX_TICKS = 120000
 MIN_TICKS = 20000
+
+# The short measurement session ("short"): every kind of tick of the default session but the
+# sit-down, in about a quarter of its ticks.
+SHORT_SESSION = (
+    (F.SEATED, 100, EV_FWD_PRESS, 0),
+    (ANY, 50, EV_FWD_RELEASE, 0),
+    (F.BENT_FORWARD, 100, EV_FWD_PRESS, 0),
+    (ANY, 50, EV_FWD_RELEASE, 0),
+    (F.STANDING, 200, EV_FWD_PRESS, 0),
+    (ANY, 50, EV_FWD_RELEASE, 0),
+    (F.STATIC_SPLIT_STANCE, 200, EV_FWD_PRESS, 0),
+    (F.SINGLE_STANCE, 0, EV_FWD_RELEASE, 4),
+    (F.STATIC_SPLIT_STANCE, 200, 0, 0),   # end marker
+)
+SESSION = DEFAULT_SESSION
+
+
+def _min_ticks():
+    return MIN_TICKS if SESSION is DEFAULT_SESSION else 0
 
 
 def runtime_name():
@@ -283,7 +311,7 @@ def time_drivers(costs, repeats):
     stub = None
     n = 0
     for rep in range(repeats):
-        s = StubSession()
+        s = StubSession(session=SESSION)
         loop = s.loop
         pilot = s.pilot
         raw = array("i")
@@ -294,7 +322,7 @@ def time_drivers(costs, repeats):
         bb = [0] * 8
         n = 0
         gc.collect()
-        while n < MAX_TICKS and not (pilot.done and n >= MIN_TICKS):
+        while n < MAX_TICKS and not (pilot.done and n >= _min_ticks()):
             s.pre_tick()
             cnt.take(a)
             _lock()
@@ -315,6 +343,7 @@ def time_drivers(costs, repeats):
         if stub is None:
             stub = stub_l
         sm = _fw_summaries(raw, stub)
+        sm["worst_ticks"] = _worst(raw, stub, 16)
         sm["misc_pystone_us"] = misc_pystone()[0]   # the machine's speed during this repeat
         per_repeat.append(sm)
         if mins is None:
@@ -374,6 +403,19 @@ def kernel_share(calls):
     return out
 
 
+def _worst(raw, stub, k):
+    """The k dearest ticks by firmware share: [session tick index, instructions (ns)]."""
+    best = []
+    for i in range(len(raw)):
+        v = raw[i] * 1000 - stub[i]
+        if len(best) < k or v > best[-1][1]:
+            best.append([i, v])
+            best.sort(key=lambda e: -e[1])
+            if len(best) > k:
+                best.pop()
+    return best
+
+
 def _fw_summaries(raw, stub):
     fw = array("i", [0] * len(raw))
     for i in range(len(raw)):
@@ -404,7 +446,7 @@ def time_loopback(repeats):
         raw = array("i")
         n = 0
         gc.collect()
-        while n < MAX_TICKS and not (pilot.done and n >= MIN_TICKS):
+        while n < MAX_TICKS and not (pilot.done and n >= _min_ticks()):
             hw.pre_tick()
             _lock()
             t0 = ticks_us()
@@ -595,7 +637,7 @@ PREEMPTED_US = 1000
 
 
 def profile(costs):
-    s = StubSession()
+    s = StubSession(session=SESSION)
     loop = s.loop
     hw = s.hw
     acc = _Acc(STAGES)
@@ -645,7 +687,7 @@ def profile(costs):
     excluded = 0
     kept = 0
     ns = len(STAGES)
-    while n < MAX_TICKS and not (pilot.done and n >= MIN_TICKS):
+    while n < MAX_TICKS and not (pilot.done and n >= _min_ticks()):
         s.pre_tick()
         for i in range(ns):
             snap_us[i] = acc.us[i]
@@ -722,7 +764,7 @@ def _bg_session(heap0, heap):
     pilot = s.pilot
     n = 0
     locked_ticks = 0
-    while n < MAX_TICKS and not (pilot.done and n >= MIN_TICKS):
+    while n < MAX_TICKS and not (pilot.done and n >= _min_ticks()):
         s.pre_tick()
         _lock()
         loop.tick()
@@ -822,8 +864,13 @@ def background_and_heap(repeats=3):
 
 
 def main(argv):
+    global SESSION
     if argv[-1] == "plain":
         argv = argv[:-1]
+    short = "short" in argv
+    if short:
+        SESSION = SHORT_SESSION
+        argv = [a for a in argv if a != "short"]
     mode = argv[1] if len(argv) > 1 else "ticks"
     out = {"runtime": runtime_name(), "mode": mode, "viper_kernels": K.parity_even is not None}
     if mode == "ticks":
@@ -832,7 +879,9 @@ def main(argv):
         costs = stub_costs()
         out["stub_costs_ns"] = costs
         out["drivers"] = time_drivers(costs, repeats)
-        out["loopback"] = time_loopback(repeats)
+        if not short:
+            out["loopback"] = time_loopback(repeats)
+        out["session"] = "short" if short else "default"
     elif mode == "profile":
         costs = stub_costs()
         out["stub_costs_ns"] = costs
