@@ -48,8 +48,25 @@ _CAN_WARN = const(0x2000A)   # F_SEND_FAIL | F_TPDO_MISSING | F_RX_BACKLOG
 _STP_DRV = const(0x0507)     # F_RESET | F_DRIVER_ERROR | F_OT | F_NO_RESPONSE | F_INIT_FAILED
 _SD_BAD = const(0x000F)      # F_WRITE_ERROR | F_FULL | F_READ_ERROR | F_OVERFLOW
 
-KNEE_REST_POLL_TICKS = const(4)   # a resting clutch is polled at 250 Hz (moving: 1 kHz)
-_KNEE_HALF = const(2)             # KNEE_REST_POLL_TICKS // 2: the right leg's slot
+# The slot schedule of the tick (docs/performance.md §10, tests/firmware/test_slots.py).
+# Every tick runs the hip loop: both hip encoders, the drive feedback and the torque RPDOs +
+# SYNC (actuate), spline, PD, the log record, and the knee clutches while they move (their lock
+# state machine counts move time in polls).  Everything else runs at the rate its physics
+# needs, in one slot of a 10-tick frame, and no tick runs more than one slot.  Between its
+# slots a group's summary bits (and its meas[] fields) hold their last value.
+SLOT_FRAME = const(10)
+_HALF_FRAME = const(5)
+SLOT_IMU = const(0)          # slots 0, 5: IMU FIFO poll (the DMP writes at 200 Hz)
+SLOT_KNEE_ENC_L = const(1)   # slots 1, 6: left knee encoder, 200 Hz
+SLOT_KNEE_ENC_R = const(2)   # slots 2, 7: right knee encoder, 200 Hz
+SLOT_CLUTCH_L = const(3)     # slot 3: resting left clutch poll, 100 Hz
+SLOT_SLOW = const(4)         # slot 4: battery age, SD-log and pilot-link flags, 100 Hz
+SLOT_CLUTCH_R = const(8)     # slot 8: resting right clutch poll, 100 Hz
+# slot 9: free.  The table as data (slot -> work), for the test and the docs:
+SLOTS = (
+    (0, "imu"), (1, "knee_enc_l"), (2, "knee_enc_r"), (3, "clutch_l"), (4, "slow"),
+    (5, "imu"), (6, "knee_enc_l"), (7, "knee_enc_r"), (8, "clutch_r"), (9, "free"),
+)
 
 # Local copies of the other modules' constants used by the tick side: on MicroPython a
 # const() is folded into the bytecode, a module attribute costs two dictionary lookups per use
@@ -242,7 +259,15 @@ class DriverHw:
         self.ready = 0                 # set by background() once the drives are enabled
         self.rec = array("i", [0] * SD.N_FIELDS)
         self._knee_cmd = -1            # unknown: the first actuate() commands both knees
-        self._knee_slot = 0            # rate split of the resting clutches' polls (read())
+        self._slot = SLOT_FRAME - 1    # slot of the last tick (SLOTS); the first tick is 0
+        self._imu_sf = _SV_SF_IMU      # summary bits held between their slots (read())
+        self._kenc_sf = 0
+        self._kenc_ev = 0
+        self._slow_sf = 0
+        imu.poll_ms = _HALF_FRAME      # the IMU is polled every 5 ms: its ages count ms
+        for i in range(4):
+            # DIAG frames (every DIAG_PERIOD reads) spread over different ticks
+            encoders[i].stagger(i * 12)
         self._last_state = -1
         self._last_event = 0
         self._ticks_us = ticks_us
@@ -288,58 +313,117 @@ class DriverHw:
             self._d_start = self._deadline_us()
         if self._link_tick is not None:
             self._link_tick()
+        slot = self._slot + 1
+        if slot >= SLOT_FRAME:
+            slot = 0
+        self._slot = slot
+        half = slot - _HALF_FRAME if slot >= _HALF_FRAME else slot    # the 200 Hz slots
         flags = self._bg_flags
         self._bg_flags = 0
         enc = self.enc
-        for i in range(4):
-            e = enc[i]
+        # --- every tick: the hip loop's inputs --------------------------------------------
+        e = enc[HIP_L]
+        e.read()
+        meas[_L_M_HIP_L] = e.mdeg
+        ef = e.flags
+        if ef & _ENC_BAD:
+            flags |= _SV_SF_HIP_ENC_L
+        ev = ef & _ENC_EVENT
+        e = enc[HIP_R]
+        e.read()
+        meas[_L_M_HIP_R] = e.mdeg
+        ef = e.flags
+        if ef & _ENC_BAD:
+            flags |= _SV_SF_HIP_ENC_L << 1
+        ev |= ef & _ENC_EVENT
+        # --- the one slot of this tick (SLOTS) -----------------------------------------------
+        if half == SLOT_IMU:
+            self._imu_poll()
+            imu = self.imu
+            meas[_L_M_PITCH] = imu.pitch_mdeg
+            imf = imu.flags
+            f = 0
+            if imf & (_IMU_F_STALE | _IMU_F_NOT_READY):
+                f = _SV_SF_IMU
+            if imf & _IMU_EVENT:
+                f |= _SV_SF_IMU_EVENT
+            self._imu_sf = f
+        elif half == SLOT_KNEE_ENC_L or half == SLOT_KNEE_ENC_R:
+            leg = half - SLOT_KNEE_ENC_L
+            e = enc[KNEE_L + leg]
             e.read()
-            meas[_L_M_HIP_L + i] = e.mdeg
+            meas[_L_M_KNEE_L + leg] = e.mdeg
             ef = e.flags
+            bit = _SV_SF_HIP_ENC_L << (KNEE_L + leg)
+            f = self._kenc_sf & ~bit
             if ef & _ENC_BAD:
-                flags |= _SV_SF_HIP_ENC_L << i      # hip L, hip R, knee L, knee R: bits 0..3
+                f |= bit
+            self._kenc_sf = f
+            bit = 1 << leg
+            f = self._kenc_ev & ~bit
             if ef & _ENC_EVENT:
-                flags |= _SV_SF_ENC_EVENT
-        self._imu_poll()
-        meas[_L_M_PITCH] = self.imu.pitch_mdeg
-        imf = self.imu.flags
-        if imf & (_IMU_F_STALE | _IMU_F_NOT_READY):
-            flags |= _SV_SF_IMU
-        if imf & _IMU_EVENT:
-            flags |= _SV_SF_IMU_EVENT
+                f |= bit
+            self._kenc_ev = f
+        elif slot == SLOT_SLOW:
+            f = 0
+            sd = self.sd
+            if sd.flags & _SD_BAD or sd.lost != self._sd_lost:
+                f = _SV_SF_LOG
+                self._sd_lost = sd.lost
+            link = self.link
+            if link is not None and not link.pilot_ok:
+                f |= _SV_SF_PILOT
+            bat = self.battery
+            if bat is not None:
+                self._bat_tick(SLOT_FRAME)
+                meas[_L_M_BATTERY_PCT] = bat.soc_pct
+                meas[_L_M_BATT_TEMP] = bat.temp_dC
+                bf = bat.flags
+                if bf & _BAT_F_LINK_BAD:
+                    f |= _SV_SF_BATT_LINK
+                if bf & _BAT_F_ALARM:
+                    f |= _SV_SF_BATT_ALARM
+            else:
+                meas[_L_M_BATTERY_PCT] = 100
+                meas[_L_M_BATT_TEMP] = 250
+            self._slow_sf = f
+        # (SLOT_CLUTCH_L / _R: below, with the clutches that move)
+        if ev or self._kenc_ev:
+            flags |= _SV_SF_ENC_EVENT
+        flags |= self._imu_sf | self._kenc_sf | self._slow_sf
+        # --- every tick: drive feedback (the CAN master drained it in the last actuate) -----
         d = self.drives
-        meas[_L_M_HIP_VEL_L] = d.vel[0]
-        meas[_L_M_HIP_VEL_R] = d.vel[1]
-        meas[_L_M_DRV_POS_L] = d.pos_mdeg[0]
-        meas[_L_M_DRV_POS_R] = d.pos_mdeg[1]
-        meas[_L_M_DRV_TQ_L] = d.torque[0]
-        meas[_L_M_DRV_TQ_R] = d.torque[1]
+        a = d.vel
+        meas[_L_M_HIP_VEL_L] = a[0]
+        meas[_L_M_HIP_VEL_R] = a[1]
+        a = d.pos_mdeg
+        meas[_L_M_DRV_POS_L] = a[0]
+        meas[_L_M_DRV_POS_R] = a[1]
+        a = d.torque
+        meas[_L_M_DRV_TQ_L] = a[0]
+        meas[_L_M_DRV_TQ_R] = a[1]
         df = d.flags
         if df & _CAN_F_BUS_OFF:
             flags |= _SV_SF_BUS_OFF
         if df & _CAN_WARN:
             flags |= _SV_SF_CAN_WARN
+        lfa = d.leg_flags
+        psa = d.pstate
+        aga = d.age_ms
         for leg in range(2):
-            lf = d.leg_flags[leg]
-            if (lf & _DRV_LINK or d.pstate[leg] != _CAN_PS_OPERATION_ENABLED
-                    or d.age_ms[leg] > _CAN_STALE_MS):
+            lf = lfa[leg]
+            if (lf & _DRV_LINK or psa[leg] != _CAN_PS_OPERATION_ENABLED
+                    or aga[leg] > _CAN_STALE_MS):
                 flags |= _SV_SF_DRIVE_LINK_L << leg
             if lf & _DRV_FAULT:
                 flags |= _SV_SF_DRIVE_FAULT_L << leg
+        # --- knee clutches: every tick while one moves (its lock state machine counts move
+        # time in polls), at rest once per frame in its own slot; the lock state every tick ---
         locked = 0
-        # Knee clutches, rate split (docs/performance.md §5): a clutch that is moving (homing is
-        # part of a move) is polled every tick, because its lock state machine counts move time
-        # in polls; one at rest only every KNEE_REST_POLL_TICKS ticks, the legs half a period
-        # apart, so no tick polls both resting clutches and a resting driver's fault is still
-        # seen within a few ms.
-        slot = self._knee_slot + 1
-        if slot >= KNEE_REST_POLL_TICKS:
-            slot = 0
-        self._knee_slot = slot
         for leg in range(2):
             k = self.knees[leg]
             st = k.lock_state
-            if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == leg * _KNEE_HALF:
+            if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == SLOT_CLUTCH_L + leg * _HALF_FRAME:
                 k.poll()
                 st = k.lock_state
             if st == _STP_LOCKED:
@@ -352,26 +436,6 @@ class DriverHw:
             if kf & _STP_F_OTPW:
                 flags |= _SV_SF_KNEE_WARN
         meas[_L_M_KNEE_LOCKED] = locked
-        sd = self.sd
-        if sd.flags & _SD_BAD or sd.lost != self._sd_lost:
-            flags |= _SV_SF_LOG
-            self._sd_lost = sd.lost
-        link = self.link
-        if link is not None and not link.pilot_ok:
-            flags |= _SV_SF_PILOT
-        bat = self.battery
-        if bat is not None:
-            self._bat_tick()
-            meas[_L_M_BATTERY_PCT] = bat.soc_pct
-            meas[_L_M_BATT_TEMP] = bat.temp_dC
-            bf = bat.flags
-            if bf & _BAT_F_LINK_BAD:
-                flags |= _SV_SF_BATT_LINK
-            if bf & _BAT_F_ALARM:
-                flags |= _SV_SF_BATT_ALARM
-        else:
-            meas[_L_M_BATTERY_PCT] = 100
-            meas[_L_M_BATT_TEMP] = 250
         meas[_L_M_TICK_US] = self.deadline_tick_us
         self.sensor_flags = flags
         meas[_L_M_SENSOR_FLAGS] = flags

@@ -265,6 +265,13 @@ class AS5048A:
         self.flags &= ~F_STALE
         return c
 
+    def stagger(self, calls):
+        """Put the next interleaved DIAG read `calls` calls later (background, before the
+        tick runs): the hardware layer spreads the encoders' DIAG frames over different ticks
+        so that no tick pays for two of them."""
+        if self.diag_period > 0:
+            self._diag_left = calls % self.diag_period
+
     def _fail(self):
         if self.age < _AGE_CAP:
             self.age += 1

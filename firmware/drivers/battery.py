@@ -9,7 +9,7 @@
 #   bat.background()   main loop: at most one SBS word read per call (~0.6 ms at 100 kHz, too
 #                      slow for the 1 ms tick), round-robin over SoC, temperature, voltage,
 #                      current and BatteryStatus, one full round every period_ms
-#   bat.tick()         1 kHz tick: ages the readings; stale -> F_STALE (allocation-free)
+#   bat.tick(ms)       tick side (every 10 ms, ms = 10): ages the readings; stale -> F_STALE
 #
 # Readings (ints): soc_pct (RelativeStateOfCharge 0x0D, %, -1 unknown), temp_dC (Temperature
 # 0x08: 0.1 K on the wire -> 0.1 deg C), voltage_mV (0x09), current_mA (0x0A, signed, + =
@@ -93,12 +93,13 @@ class SmartBattery:
         self._since = period_ms         # ms since the round started (the first starts at once)
 
     # ------------------------------------------------------------------ tick
-    def tick(self):
-        """1 kHz: age the readings (allocation-free)."""
+    def tick(self, ms=1):
+        """Age the readings by `ms` (allocation-free): the hardware layer calls it in its slow
+        slot, every 10 ms with ms = 10 (firmware/hw.py slot table)."""
         if self.age_ms < _AGE_CAP:
-            self.age_ms += 1
+            self.age_ms += ms
         if self._since < _AGE_CAP:
-            self._since += 1
+            self._since += ms
         if self.age_ms > self.stale_ms:
             self.flags |= F_STALE
 

@@ -147,6 +147,9 @@ class MPU9250:
         self.verify_errors = 0
         self.fifo_count = 0
         self._reset_left = 0
+        # ms between two poll() calls: the tick polls the DMP's 200 Hz FIFO in its own slot
+        # every 5 ms (firmware/hw.py slot table); the ages and the reset wait count ms
+        self.poll_ms = 1
 
     # --- register access (tick-safe) -----------------------------------------------------------
     def _wreg(self, reg, val):
@@ -325,8 +328,8 @@ class MPU9250:
         if not self.ready:
             return self._no_packet()
         if self._reset_left > 0:
-            self._reset_left -= 1
-            if self._reset_left == 0:
+            self._reset_left -= self.poll_ms
+            if self._reset_left <= 0:
                 self._fifo_reset_finish()
             return self._no_packet()
         n = self._fifo_count()
@@ -366,7 +369,7 @@ class MPU9250:
 
     def _no_packet(self):
         if self.age_ms < _AGE_CAP:
-            self.age_ms += 1
+            self.age_ms += self.poll_ms
         if self.age_ms > STALE_MS:
             self.flags |= F_STALE
         return 0
