@@ -285,25 +285,91 @@ class CanMaster:
         """Drain up to _MAX_RX frames, then per-drive bookkeeping (loss, heartbeat, age)."""
         self._ms = (self._ms + 1) & _LIM30   # wraps after 12 days; differences are masked
         rx = self._rx
+        mv = self._rxmv
+        anyf = self._any
+        recv = self._recv
+        d = self._rxbuf
+        ids = self.node_ids
+        id0 = ids[0]
+        id1 = ids[1]
+        # the per-drive arrays in locals: one attribute lookup each per tick, not per use
+        leg_flags = self.leg_flags
+        got_a = self._got
+        age = self.age_ms
         n = 0
-        while n < _MAX_RX and self._any(0):
-            rx[3] = self._rxmv        # full-length view again (the adapter may shorten it)
-            self._recv(0, rx)
-            self._dispatch(rx[0], len(rx[3]))
+        while n < _MAX_RX and anyf(0):
+            rx[3] = mv                # full-length view again (the adapter may shorten it)
+            recv(0, rx)
             n += 1
+            cob = rx[0]
+            dlc = len(rx[3])
+            node = cob & 0x7F
+            fn = cob & 0x780
+            if node == id0:
+                leg = 0
+            elif node == id1:
+                leg = 1
+            else:
+                continue
+            # the two TPDOs of every SYNC written out here (4 frames a tick); the rest below
+            if fn == COB_TPDO1 and dlc >= 4:
+                sw = d[0] | (d[1] << 8)
+                self.statusword[leg] = sw
+                self.pstate[leg] = _PS_OF_LOW7[sw & 0x7F]
+                p = d[2] | (d[3] << 8)
+                if p & 0x8000:
+                    p -= 0x10000
+                lim = self._fb_lim
+                if -lim < p < lim:
+                    # _div_round(p * num, den) written out
+                    p *= self._fb_num
+                    den = self._fb_den
+                    p = (p + (den >> 1)) // den if p >= 0 else -((-p + (den >> 1)) // den)
+                else:
+                    p = 0
+                self.torque[leg] = p
+                if dlc >= 5:
+                    m = d[4]
+                    self.mode[leg] = m - 256 if m & 0x80 else m
+                got_a[leg] |= 1
+                age[leg] = 0
+            elif fn == COB_TPDO2 and dlc >= 8:
+                # _units_to_mdeg() twice, written out
+                num = self._p_num
+                den = self._p_den
+                lim = self._p_lim
+                half = den >> 1
+                i = 0
+                while i < 8:
+                    b3 = d[i + 3]
+                    # the top byte first: 0x40..0xBF would not fit a 31-bit small int once shifted
+                    if 0x40 <= b3 < 0xC0:
+                        leg_flags[leg] |= F_RANGE      # keep the last value
+                    else:
+                        v = (d[i] | (d[i + 1] << 8) | (d[i + 2] << 16)
+                             | ((b3 - 256 if b3 & 0x80 else b3) << 24))
+                        if v > lim or v < -lim:
+                            leg_flags[leg] |= F_RANGE
+                        else:
+                            v *= num
+                            v = (v + half) // den if v >= 0 else -((half - v) // den)
+                            if i == 0:
+                                self.pos_mdeg[leg] = v
+                            else:
+                                self.vel[leg] = v
+                    i += 4
+                got_a[leg] |= 2
+            else:
+                self._dispatch(leg, fn, dlc)
         self.rx_frames = (self.rx_frames + n) & _LIM30
-        if n == _MAX_RX and self._any(0):
+        if n == _MAX_RX and anyf(0):
             self.rx_backlog = (self.rx_backlog + 1) & _LIM30
             self._mflags |= F_RX_BACKLOG
         else:
             self._mflags &= ~F_RX_BACKLOG
         running = self.phase >= PH_ENABLE and self.phase != PH_FAILED
         en = True
-        # the per-drive arrays in locals: one attribute lookup each per tick, not per use
-        leg_flags = self.leg_flags
-        got_a = self._got
         lost = self.lost_tpdo
-        age = self.age_ms
         hb_age = self.hb_age
         pstate = self.pstate
         sync_running = self._sync_out and running
@@ -345,61 +411,14 @@ class CanMaster:
                     or a > STALE_MS):
                 en = False
         self.enabled = en and self.enable_req == 1
-        f = self._mflags | self.leg_flags[0] | self.leg_flags[1]
+        f = self._mflags | leg_flags[0] | leg_flags[1]
         self.flags = f
         self.flags_seen |= f
 
-    def _dispatch(self, cob, dlc):
-        node = cob & 0x7F
-        ids = self.node_ids
-        if node == ids[0]:
-            leg = 0
-        elif node == ids[1]:
-            leg = 1
-        else:
-            return
-        fn = cob & 0x780
+    def _dispatch(self, leg, fn, dlc):
+        """The frames of one drive other than its TPDOs (receive() decodes those itself)."""
         d = self._rxbuf
-        if fn == COB_TPDO1 and dlc >= 4:
-            sw = d[0] | (d[1] << 8)
-            self.statusword[leg] = sw
-            self.pstate[leg] = _PS_OF_LOW7[sw & 0x7F]
-            p = d[2] | (d[3] << 8)
-            if p & 0x8000:
-                p -= 0x10000
-            self.torque[leg] = _div_round(p * self._fb_num, self._fb_den) if -self._fb_lim < p < self._fb_lim else 0
-            if dlc >= 5:
-                m = d[4]
-                self.mode[leg] = m - 256 if m & 0x80 else m
-            self._got[leg] |= 1
-            self.age_ms[leg] = 0
-        elif fn == COB_TPDO2 and dlc >= 8:
-            # _units_to_mdeg() twice, written out: this runs for both drives every tick
-            num = self._p_num
-            den = self._p_den
-            lim = self._p_lim
-            half = den >> 1
-            i = 0
-            while i < 8:
-                b3 = d[i + 3]
-                # the top byte first: 0x40..0xBF would not fit a 31-bit small int once shifted
-                if 0x40 <= b3 < 0xC0:
-                    self.leg_flags[leg] |= F_RANGE      # keep the last value
-                else:
-                    v = (d[i] | (d[i + 1] << 8) | (d[i + 2] << 16)
-                         | ((b3 - 256 if b3 & 0x80 else b3) << 24))
-                    if v > lim or v < -lim:
-                        self.leg_flags[leg] |= F_RANGE
-                    else:
-                        v *= num
-                        v = (v + half) // den if v >= 0 else -((half - v) // den)
-                        if i == 0:
-                            self.pos_mdeg[leg] = v
-                        else:
-                            self.vel[leg] = v
-                i += 4
-            self._got[leg] |= 2
-        elif fn == COB_EMCY and dlc >= 3:
+        if fn == COB_EMCY and dlc >= 3:
             self._emcy(leg, d[0] | (d[1] << 8), d[2])
         elif fn == COB_HEARTBEAT and dlc >= 1:
             st = d[0]
@@ -489,6 +508,8 @@ class CanMaster:
         ok = True
         pstate = self.pstate
         fr = self._fr
+        send = self._send
+        rpdo_id = self._rpdo_id
         steady = self.enable_req
         for leg in range(2):
             ps = pstate[leg]
@@ -505,7 +526,9 @@ class CanMaster:
                     t = lim
                 elif t < -lim:
                     t = -lim
-                p = _div_round(t * self._tq_num, self._tq_den)
+                p = t * self._tq_num       # _div_round(p, den) written out
+                den = self._tq_den
+                p = (p + (den >> 1)) // den if p >= 0 else -((-p + (den >> 1)) // den)
                 mp = self._max_permille
                 if p > mp:
                     p = mp
@@ -516,12 +539,17 @@ class CanMaster:
             b[1] = (cw >> 8) & 0xFF
             b[2] = p & 0xFF
             b[3] = (p >> 8) & 0xFF
-            if not self._tx(b, self._rpdo_id[leg]):
+            try:                       # _tx() written out (3 frames a tick)
+                send(b, rpdo_id[leg])
+            except OSError:
+                self._send_failed()
                 ok = False
-        if self._tx(self._sync, COB_SYNC):
+        try:
+            send(self._sync, COB_SYNC)
             self._sync_out = 1
             self.sync_count = (self.sync_count + 1) & _LIM30
-        else:
+        except OSError:
+            self._send_failed()
             ok = False
         # the master's own heartbeat, every hb_period_ms (the drives quick-stop without it)
         h = self._hb_t + 1
@@ -541,12 +569,15 @@ class CanMaster:
             self._send(buf, cob)
             return True
         except OSError:
-            if self.send_errors < _LIM30:
-                self.send_errors += 1
-            self._mflags |= F_SEND_FAIL
-            self.flags |= F_SEND_FAIL
-            self.flags_seen |= F_SEND_FAIL
+            self._send_failed()
             return False
+
+    def _send_failed(self):
+        if self.send_errors < _LIM30:
+            self.send_errors += 1
+        self._mflags |= F_SEND_FAIL
+        self.flags |= F_SEND_FAIL
+        self.flags_seen |= F_SEND_FAIL
 
     # ------------------------------------------------------------------ background
     def enable(self):
