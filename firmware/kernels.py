@@ -30,6 +30,38 @@ def parity_even(w: int) -> bool:
     return (w & 1) == 0
 
 @micropython.viper
+def angle_word(rx: ptr8) -> int:
+    # firmware/drivers/as5048a.py angle_word_plain: count, -1 parity error, -2 EF
+    w = (rx[0] << 8) | rx[1]
+    p = w ^ (w >> 8)
+    p ^= p >> 4
+    p ^= p >> 2
+    p ^= p >> 1
+    if p & 1:
+        return -1
+    if w & 0x4000:
+        return -2
+    return w & 0x3FFF
+
+@micropython.viper
+def counts_mdeg(c: int, zero: int, sign: int) -> int:
+    # firmware/drivers/as5048a.py counts_mdeg_plain step for step
+    d = c - zero
+    if d >= 8192:
+        d -= 16384
+    elif d < -8192:
+        d += 16384
+    p = d * 5625
+    if p >= 0:
+        a = (p >> 8) + ((p >> 7) & 1)
+    else:
+        p = 0 - p
+        a = 0 - ((p >> 8) + ((p >> 7) & 1))
+    if sign < 0 and a != -180000:
+        a = 0 - a
+    return a
+
+@micropython.viper
 def pack_record(buf: ptr8, off: int, rec: ptr32):
     # fields 0, 1: int32
     v = rec[0]
@@ -137,6 +169,8 @@ def atan2_mdeg(y: int, x: int) -> int:
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
+angle_word = None
+counts_mdeg = None
 pack_record = None
 atan2_mdeg = None
 
@@ -148,6 +182,8 @@ if HAVE_VIPER:
     _ns = {"_ATAN_TAB": array("i", ATAN_TAB)}   # the one CORDIC table, as a buffer for ptr32
     exec(_VIPER_SOURCE, _ns)
     parity_even = _ns["parity_even"]
+    angle_word = _ns["angle_word"]
+    counts_mdeg = _ns["counts_mdeg"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]
     _ns = None

@@ -85,6 +85,45 @@ if _K.parity_even is not None:
     parity_ok = _K.parity_even
 
 
+def angle_word_plain(rx):
+    """The answer in rx[0..1] to a READ_ANGLE frame: the 14-bit count, -1 if the word fails
+    even parity (FS §2), -2 if it carries EF = 1 (FS §3).  Plain twin of kernels.angle_word."""
+    w = (rx[0] << 8) | rx[1]
+    p = w ^ (w >> 8)
+    p ^= p >> 4
+    p ^= p >> 2
+    p ^= p >> 1
+    if p & 1:
+        return -1
+    if w & _EF:
+        return -2
+    return w & _DATA
+
+
+def counts_mdeg_plain(c, zero, sign):
+    """angle_mdeg() of count c >= 0: fixed.counts_to_mdeg(c, zero) written out, negated for
+    sign < 0 (except -180000, which has no positive twin in [-180000, 180000)).  Plain twin of
+    kernels.counts_mdeg; test_as5048a checks it against counts_to_mdeg for every count."""
+    d = c - zero
+    if d >= 8192:
+        d -= 16384
+    elif d < -8192:
+        d += 16384
+    p = d * 5625                  # (count - zero) * 360000 / 16384 = * 5625 / 256
+    if p >= 0:
+        a = (p >> 8) + ((p >> 7) & 1)
+    else:
+        p = -p
+        a = -((p >> 8) + ((p >> 7) & 1))
+    if sign < 0 and a != -180000:
+        a = -a
+    return a
+
+
+angle_word = _K.angle_word or angle_word_plain
+counts_mdeg = _K.counts_mdeg or counts_mdeg_plain
+
+
 def command(addr, read):
     """Command word for `addr` (R/W bit 1 = read) with the even-parity bit (FS §2)."""
     w = (addr & _DATA) | (0x4000 if read else 0)
@@ -99,6 +138,7 @@ class AS5048A:
         self._wr = spi.write_readinto
         self._tx = bytearray(2)
         self._rx = bytearray(2)
+        self._tx_angle = bytearray(b"\xff\xff")   # CMD_READ_ANGLE, never written
         cs.value(1)
         self.diag_period = diag_period  # 0 disables the interleaved DIAG read
         self._diag_left = 0             # 0 -> next read() interleaves a DIAG read
@@ -203,7 +243,42 @@ class AS5048A:
     # --- tick ----------------------------------------------------------------------------------
     def read(self):
         """Angle count 0..16383, or -1 if no valid angle was obtained this call (tick-safe)."""
-        self.flags &= ~_PER_CALL
+        f = self.flags & ~_PER_CALL
+        self.flags = f
+        left = self._diag_left - 1
+        if self._busy or not self._primed or left < 0:
+            return self._read_full()
+        # The tick's common path (2-4 encoders per tick): one READ_ANGLE frame, its answer
+        # checked and turned into a count by one kernel call (parity, EF, data bits).
+        self._diag_left = left
+        rx = self._rx
+        self._cs(0)
+        self._wr(self._tx_angle, rx)
+        self._cs(1)
+        c = angle_word(rx)
+        if c <= 0:
+            # a bad word (parity, EF: recovery frames) or count 0 (the stuck-low check)
+            return self._read_word((rx[0] << 8) | rx[1], 0)
+        if f & _DIAG_INVALID:
+            return self._fail()  # FS §7 validity rule: OCF = 1 and COF = 0 required
+        if c == self.count:
+            if self._same < FROZEN_AFTER:
+                self._same += 1
+                if self._same == FROZEN_AFTER:
+                    self.frozen_events += 1
+                    f |= F_FROZEN
+        else:
+            self._same = 0
+            f &= ~F_FROZEN
+            self.count = c
+            self.mdeg = counts_mdeg(c, self.zero, self.sign)   # once per new count
+        self.age = 0
+        self.flags = f & ~F_STALE
+        return c
+
+    def _read_full(self):
+        """read() when the pipeline is not primed, diagnose() holds the bus, or a DIAG read
+        is due."""
         if self._busy:
             self.busy_skips += 1
             self.flags |= F_BUSY
@@ -220,15 +295,10 @@ class AS5048A:
         else:
             if self.diag_period > 0:
                 self._diag_left = left
-            # _xfer(CMD_READ_ANGLE) written out: the tick's common path, 4 encoders per tick
-            tx = self._tx
-            rx = self._rx
-            tx[0] = CMD_READ_ANGLE >> 8
-            tx[1] = CMD_READ_ANGLE & 0xFF
-            self._cs(0)
-            self._wr(tx, rx)
-            self._cs(1)
-            w = (rx[0] << 8) | rx[1]
+            w = self._xfer(CMD_READ_ANGLE)
+        return self._read_word(w, diag_done)
+
+    def _read_word(self, w, diag_done):
         tries = 0
         while True:
             if not parity_ok(w):
@@ -319,23 +389,5 @@ class AS5048A:
         return a
 
     def _update_mdeg(self):
-        # angle_mdeg() with fixed.counts_to_mdeg written out (once per new count, up to 4 per
-        # tick); test_as5048a checks both agree for every count, zero and sign
         c = self.count
-        if c < 0:
-            self.mdeg = 0
-            return
-        d = c - self.zero
-        if d >= 8192:
-            d -= 16384
-        elif d < -8192:
-            d += 16384
-        p = d * 5625                  # (count - zero) * 360000 / 16384 = * 5625 / 256
-        if p >= 0:
-            a = (p >> 8) + ((p >> 7) & 1)
-        else:
-            p = -p
-            a = -((p >> 8) + ((p >> 7) & 1))
-        if self.sign < 0 and a != -180000:
-            a = -a
-        self.mdeg = a
+        self.mdeg = counts_mdeg(c, self.zero, self.sign) if c >= 0 else 0

@@ -25,6 +25,10 @@ def test_kernels_present_exactly_where_viper_is():
     assert (K.parity_even is not None) == HAVE_VIPER
     assert (K.pack_record is not None) == HAVE_VIPER
     assert (K.atan2_mdeg is not None) == HAVE_VIPER
+    assert (K.angle_word is not None) == HAVE_VIPER
+    assert (K.counts_mdeg is not None) == HAVE_VIPER
+    assert (ENC.angle_word is K.angle_word) == HAVE_VIPER
+    assert (ENC.counts_mdeg is K.counts_mdeg) == HAVE_VIPER
     assert (IMU.atan2_mdeg is K.atan2_mdeg) == HAVE_VIPER
     # the drivers use the kernel where it exists
     assert (ENC.parity_ok is K.parity_even) == HAVE_VIPER
@@ -133,3 +137,47 @@ def test_atan2_viper_equals_plain():
         return
     for y, x in _atan_args(5000):
         assert K.atan2_mdeg(y, x) == FX.atan2_mdeg(y, x), (y, x)
+
+
+def test_angle_word_plain_against_the_frame_fields():
+    # FS §2/§3: bit 15 even parity over the word, bit 14 EF, bits 13..0 the data
+    rx = bytearray(2)
+    w = 0
+    while w < 0x10000:
+        rx[0] = w >> 8
+        rx[1] = w & 0xFF
+        if _popcount(w) % 2:
+            want = -1
+        elif w & 0x4000:
+            want = -2
+        else:
+            want = w & 0x3FFF
+        assert ENC.angle_word_plain(rx) == want
+        w += 1
+
+
+def test_angle_word_viper_equals_plain_on_every_word():
+    if K.angle_word is None:
+        return
+    rx = bytearray(2)
+    w = 0
+    while w < 0x10000:
+        rx[0] = w >> 8
+        rx[1] = w & 0xFF
+        assert K.angle_word(rx) == ENC.angle_word_plain(rx)
+        w += 1
+
+
+def test_counts_mdeg_plain_against_fixed_and_viper_equals_plain():
+    for zero in (0, 1, 5000, 8191, 8192, 16383):
+        for sign in (1, -1):
+            c = 0
+            while c < 16384:
+                a = FX.counts_to_mdeg(c, zero)
+                if sign < 0 and a != -180000:
+                    a = -a
+                p = ENC.counts_mdeg_plain(c, zero, sign)
+                assert p == a
+                if K.counts_mdeg is not None:
+                    assert K.counts_mdeg(c, zero, sign) == p
+                c += 7 if zero else 1
