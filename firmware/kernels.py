@@ -62,6 +62,196 @@ def counts_mdeg(c: int, zero: int, sign: int) -> int:
     return a
 
 @micropython.viper
+def spline_sample(coef: ptr32, offset: int, npieces: int, io: ptr32) -> int:
+    # firmware/control/spline.py sample() step for step, t_ms in io[0] on entry, angle and rate
+    # out in io[0], io[1] (4 arguments: the most a viper function takes on every port).
+    # Signed words are sign-extended from bit 31: a ptr32 load is zero-extended on 64-bit
+    # machine words and sign-extended on 32-bit ones.
+    if npieces <= 0:
+        return 0
+    sxm = -1 << 31
+    t = io[0]
+    if (t >> 31) & 1:
+        t |= sxm
+    if t < 0:
+        t = 0
+    base = offset
+    i = 1
+    while i < npieces:
+        d = coef[base]
+        if t <= d:
+            break
+        t -= d
+        base += 11
+        i += 1
+    d = coef[base]
+    if t > d:
+        t = d
+    u = (t * coef[base + 1] + 8192) >> 14
+    if u > 32768:
+        u = 32768
+    j = 0
+    while j < 2:
+        if j == 0:
+            lo_k = base + 2       # c0 .. c4
+            k = base + 6
+        else:
+            lo_k = base + 7       # e0 .. e3
+            k = base + 10
+        acc = coef[k]
+        if (acc >> 31) & 1:
+            acc |= sxm
+        while k > lo_k:
+            k -= 1
+            # acc = coef[k] + mul_q15(acc, u), firmware/fixed.py's split multiply
+            m = acc
+            if m < 0:
+                m = 0 - m
+            lo = (m & 0x7FFF) * u
+            r = (m >> 15) * u + (lo >> 15) + ((lo >> 14) & 1)
+            if acc < 0:
+                r = 0 - r
+            c = coef[k]
+            if (c >> 31) & 1:
+                c |= sxm
+            acc = c + r
+        io[j] = acc
+        j += 1
+    return 1
+
+@micropython.viper
+def pd_torque(io: ptr32, thermal_e: ptr32, thermal_limit: ptr32, last: ptr32) -> int:
+    # firmware/control/controller.py torque_io() step for step (the layout of io is there)
+    sxm = -1 << 31
+    leg = io[0]
+    kp = io[1]
+    if (kp >> 31) & 1:
+        kp |= sxm
+    kd = io[2]
+    if (kd >> 31) & 1:
+        kd |= sxm
+    ref = io[3]
+    if (ref >> 31) & 1:
+        ref |= sxm
+    vref = io[4]
+    if (vref >> 31) & 1:
+        vref |= sxm
+    meas = io[5]
+    if (meas >> 31) & 1:
+        meas |= sxm
+    vmeas = io[6]
+    if (vmeas >> 31) & 1:
+        vmeas |= sxm
+    ext = io[7]
+    if (ext >> 31) & 1:
+        ext |= sxm
+    flex = io[8]
+    f = 0
+    if kp < 0 or kp > 100000 or kd < 0 or kd > 100000:
+        f |= 0x40
+        if kp < 0:
+            kp = 0
+        elif kp > 100000:
+            kp = 100000
+        if kd < 0:
+            kd = 0
+        elif kd > 100000:
+            kd = 100000
+    if meas > 360000 or meas < -360000:
+        f |= 0x40
+        if meas > 0:
+            meas = 360000
+        else:
+            meas = -360000
+    if vref > 1000000 or vref < -1000000:
+        f |= 0x40
+        if vref > 0:
+            vref = 1000000
+        else:
+            vref = -1000000
+    if vmeas > 1000000 or vmeas < -1000000:
+        f |= 0x40
+        if vmeas > 0:
+            vmeas = 1000000
+        else:
+            vmeas = -1000000
+    if ref > flex:
+        ref = flex
+        if vref > 0:
+            vref = 0
+        f |= 0x08
+    elif ref < ext:
+        ref = ext
+        if vref < 0:
+            vref = 0
+        f |= 0x04
+    err = ref - meas
+    se = 0
+    if err < 0:
+        se = 1
+        err = 0 - err
+    qe = err // 1000
+    re = err - qe * 1000
+    hi = kp * qe
+    lo = kp * re
+    if se:
+        hi = 0 - hi
+        lo = 0 - lo
+    if kd != 0:
+        derr = vref - vmeas
+        sd = 0
+        if derr < 0:
+            sd = 1
+            derr = 0 - derr
+        qd = derr // 1000
+        rd = derr - qd * 1000
+        if sd:
+            hi -= kd * qd
+            lo -= kd * rd
+        else:
+            hi += kd * qd
+            lo += kd * rd
+    if lo < 0:
+        tq = hi - (0 - lo + 500) // 1000
+    else:
+        tq = hi + (lo + 500) // 1000
+    if meas > flex and tq > 0:
+        tq = 0
+        f |= 0x20
+    elif meas < ext and tq < 0:
+        tq = 0
+        f |= 0x10
+    lim = thermal_limit[leg]
+    if lim < 152000:
+        f |= 0x02
+    if tq > lim:
+        tq = lim
+        f |= 0x01
+    elif tq < 0 - lim:
+        tq = 0 - lim
+        f |= 0x01
+    if tq >= 0:
+        a = tq >> 3
+    else:
+        a = (0 - tq) >> 3
+    e = thermal_e[leg]
+    e += (a * a - e + 4096) >> 13
+    thermal_e[leg] = e
+    if e <= 23237102:
+        lim = 152000
+    elif e >= 27431406:
+        lim = 41900
+    else:
+        u = (e - 23237102) >> 7
+        lim = 152000 - ((110100 >> 15) * u + (((110100 & 0x7FFF) * u) >> 15))
+    thermal_limit[leg] = lim
+    s = 8 * leg
+    io[9] = (io[9] & ~(0xFF << s)) | (f << s)
+    last[leg] = tq
+    io[10] = tq
+    return tq
+
+@micropython.viper
 def pack_record(buf: ptr8, off: int, rec: ptr32):
     # fields 0, 1: int32
     v = rec[0]
@@ -171,6 +361,8 @@ def atan2_mdeg(y: int, x: int) -> int:
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
 angle_word = None
 counts_mdeg = None
+spline_sample = None
+pd_torque = None
 pack_record = None
 atan2_mdeg = None
 
@@ -184,6 +376,8 @@ if HAVE_VIPER:
     parity_even = _ns["parity_even"]
     angle_word = _ns["angle_word"]
     counts_mdeg = _ns["counts_mdeg"]
+    spline_sample = _ns["spline_sample"]
+    pd_torque = _ns["pd_torque"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]
     _ns = None

@@ -23,6 +23,7 @@ from array import array
 
 from firmware.compat import const
 from firmware.fixed import isqrt
+from firmware import kernels as _K
 
 LEFT = const(0)
 RIGHT = const(1)
@@ -73,6 +74,21 @@ F_STOP_FLEX = const(0x20)   # measured beyond flexion envelope: flexion torque z
 F_INPUT_CLAMP = const(0x40) # a gain, angle or rate was outside its documented range
 
 
+# Layout of Controller.io, the one buffer torque_io() / kernels.pd_torque read and write.
+IO_LEG = const(0)
+IO_KP = const(1)
+IO_KD = const(2)
+IO_REF = const(3)
+IO_VREF = const(4)
+IO_MEAS = const(5)
+IO_VMEAS = const(6)
+IO_EXT = const(7)       # envelope (hard stop + margin), set at construction
+IO_FLEX = const(8)
+IO_FLAGS = const(9)     # out: Controller.flags
+IO_TAU = const(10)      # out: the torque command
+IO_WORDS = const(11)
+
+
 class Controller:
     def __init__(self, margin_mdeg=ENVELOPE_MARGIN_MDEG):
         # A margin outside [0, 40 deg] would void the |err| bound used in torque().
@@ -85,7 +101,12 @@ class Controller:
         self.thermal_e = array("i", [0, 0])                  # I^2t state per leg
         self.thermal_limit = array("i", [TORQUE_PEAK_MNM, TORQUE_PEAK_MNM])
         self.last = array("i", [0, 0])                       # last commanded torque per leg
-        self.flags = 0
+        # inputs, envelope, flags and result of one torque() call (IO_*), so that the kernel
+        # takes four buffers instead of nine ints
+        self.io = array("i", [0] * IO_WORDS)
+        self.io[IO_EXT] = self.ext_limit
+        self.io[IO_FLEX] = self.flex_limit
+        self.kernel = _K.pd_torque or torque_io
 
     def reset(self):
         """Cold motors (power-up).  Background only."""
@@ -93,7 +114,7 @@ class Controller:
             self.thermal_e[leg] = 0
             self.thermal_limit[leg] = TORQUE_PEAK_MNM
             self.last[leg] = 0
-        self.flags = 0
+        self.io[IO_FLAGS] = 0
 
     def rms_mnm(self, leg):
         """Present RMS torque estimate in mN*m (background / tests: 8*sqrt(E))."""
@@ -103,110 +124,140 @@ class Controller:
         """Torque command in mN*m for one leg; call once per leg per tick.
 
         kp mN*m/deg, kd mN*m*s/deg (kd == 0: P control, the static states), ref/meas mdeg,
-        vref/vmeas mdeg/s.  Returns an int in [-152000, 152000].
+        vref/vmeas mdeg/s.  Returns an int in [-152000, 152000].  (The tick fills self.io
+        itself and calls self.kernel: one call instead of two.)
         """
-        f = 0
-        # 1. Input ranges (each clamp guarantees a bound used below).
-        if kp < 0 or kp > GAIN_MAX or kd < 0 or kd > GAIN_MAX:
-            f |= F_INPUT_CLAMP
-            kp = 0 if kp < 0 else (GAIN_MAX if kp > GAIN_MAX else kp)
-            kd = 0 if kd < 0 else (GAIN_MAX if kd > GAIN_MAX else kd)
-        if meas > ANGLE_IN_MAX_MDEG or meas < -ANGLE_IN_MAX_MDEG:
-            f |= F_INPUT_CLAMP
-            meas = ANGLE_IN_MAX_MDEG if meas > 0 else -ANGLE_IN_MAX_MDEG
-        if vref > RATE_IN_MAX_MDEG_S or vref < -RATE_IN_MAX_MDEG_S:
-            f |= F_INPUT_CLAMP
-            vref = RATE_IN_MAX_MDEG_S if vref > 0 else -RATE_IN_MAX_MDEG_S
-        if vmeas > RATE_IN_MAX_MDEG_S or vmeas < -RATE_IN_MAX_MDEG_S:
-            f |= F_INPUT_CLAMP
-            vmeas = RATE_IN_MAX_MDEG_S if vmeas > 0 else -RATE_IN_MAX_MDEG_S
+        io = self.io
+        io[IO_LEG] = leg
+        io[IO_KP] = kp
+        io[IO_KD] = kd
+        io[IO_REF] = ref
+        io[IO_VREF] = vref
+        io[IO_MEAS] = meas
+        io[IO_VMEAS] = vmeas
+        return self.kernel(io, self.thermal_e, self.thermal_limit, self.last)
 
-        # 2. Reference envelope: never command a set point into (or past) a hard stop.
-        if ref > self.flex_limit:
-            ref = self.flex_limit
-            if vref > 0:
-                vref = 0
-            f |= F_REF_FLEX
-        elif ref < self.ext_limit:
-            ref = self.ext_limit
-            if vref < 0:
-                vref = 0
-            f |= F_REF_EXT
+    @property
+    def flags(self):
+        """F_* bits of the last torque() per leg: leg L in bits 0-7, leg R in bits 8-15."""
+        return self.io[IO_FLAGS]
 
-        # 3. P / PD.  |err| <= 130000 + 360000 = 490000 (ref within the envelope, meas within
-        # +-360000), |derr| <= 2e6.  Split each magnitude as q*1000 + r (0 <= r < 1000):
-        #   hi = kp*qe + kd*qd      <= 1e5*490 + 1e5*2000 = 2.5e8
-        #   lo = kp*re + kd*rd      <= 1e5*999 * 2       = 2.0e8
-        # torque = hi + round(lo/1000), exact to 0.5 mN*m; no product reaches 2**30.
-        err = ref - meas
-        se = err < 0
-        if se:
-            err = -err
-        qe = err // 1000
-        re = err - qe * 1000
-        hi = kp * qe
-        lo = kp * re
-        if se:
-            hi = -hi
-            lo = -lo
-        if kd != 0:
-            derr = vref - vmeas
-            sd = derr < 0
-            if sd:
-                derr = -derr
-            qd = derr // 1000
-            rd = derr - qd * 1000
-            if sd:
-                hi -= kd * qd
-                lo -= kd * rd
-            else:
-                hi += kd * qd
-                lo += kd * rd
-        if lo < 0:
-            r = (-lo + 500) // 1000
-            tq = hi - r
+
+def torque_io(io, thermal_e, thermal_limit, last):
+    """Controller.torque() on the io layout (IO_*): the plain twin of kernels.pd_torque, which
+    the tick calls directly where the runtime has viper (test_kernels: bit for bit equal)."""
+    leg = io[IO_LEG]
+    kp = io[IO_KP]
+    kd = io[IO_KD]
+    ref = io[IO_REF]
+    vref = io[IO_VREF]
+    meas = io[IO_MEAS]
+    vmeas = io[IO_VMEAS]
+    ext_limit = io[IO_EXT]
+    flex_limit = io[IO_FLEX]
+    f = 0
+    # 1. Input ranges (each clamp guarantees a bound used below).
+    if kp < 0 or kp > GAIN_MAX or kd < 0 or kd > GAIN_MAX:
+        f |= F_INPUT_CLAMP
+        kp = 0 if kp < 0 else (GAIN_MAX if kp > GAIN_MAX else kp)
+        kd = 0 if kd < 0 else (GAIN_MAX if kd > GAIN_MAX else kd)
+    if meas > ANGLE_IN_MAX_MDEG or meas < -ANGLE_IN_MAX_MDEG:
+        f |= F_INPUT_CLAMP
+        meas = ANGLE_IN_MAX_MDEG if meas > 0 else -ANGLE_IN_MAX_MDEG
+    if vref > RATE_IN_MAX_MDEG_S or vref < -RATE_IN_MAX_MDEG_S:
+        f |= F_INPUT_CLAMP
+        vref = RATE_IN_MAX_MDEG_S if vref > 0 else -RATE_IN_MAX_MDEG_S
+    if vmeas > RATE_IN_MAX_MDEG_S or vmeas < -RATE_IN_MAX_MDEG_S:
+        f |= F_INPUT_CLAMP
+        vmeas = RATE_IN_MAX_MDEG_S if vmeas > 0 else -RATE_IN_MAX_MDEG_S
+
+    # 2. Reference envelope: never command a set point into (or past) a hard stop.
+    if ref > flex_limit:
+        ref = flex_limit
+        if vref > 0:
+            vref = 0
+        f |= F_REF_FLEX
+    elif ref < ext_limit:
+        ref = ext_limit
+        if vref < 0:
+            vref = 0
+        f |= F_REF_EXT
+
+    # 3. P / PD.  |err| <= 130000 + 360000 = 490000 (ref within the envelope, meas within
+    # +-360000), |derr| <= 2e6.  Split each magnitude as q*1000 + r (0 <= r < 1000):
+    #   hi = kp*qe + kd*qd      <= 1e5*490 + 1e5*2000 = 2.5e8
+    #   lo = kp*re + kd*rd      <= 1e5*999 * 2       = 2.0e8
+    # torque = hi + round(lo/1000), exact to 0.5 mN*m; no product reaches 2**30.
+    err = ref - meas
+    se = err < 0
+    if se:
+        err = -err
+    qe = err // 1000
+    re = err - qe * 1000
+    hi = kp * qe
+    lo = kp * re
+    if se:
+        hi = -hi
+        lo = -lo
+    if kd != 0:
+        derr = vref - vmeas
+        sd = derr < 0
+        if sd:
+            derr = -derr
+        qd = derr // 1000
+        rd = derr - qd * 1000
+        if sd:
+            hi -= kd * qd
+            lo -= kd * rd
         else:
-            r = (lo + 500) // 1000
-            tq = hi + r
+            hi += kd * qd
+            lo += kd * rd
+    if lo < 0:
+        r = (-lo + 500) // 1000
+        tq = hi - r
+    else:
+        r = (lo + 500) // 1000
+        tq = hi + r
 
-        # 4. Hard-stop guard: beyond the envelope, torque toward the stop is zeroed.
-        if meas > self.flex_limit and tq > 0:
-            tq = 0
-            f |= F_STOP_FLEX
-        elif meas < self.ext_limit and tq < 0:
-            tq = 0
-            f |= F_STOP_EXT
+    # 4. Hard-stop guard: beyond the envelope, torque toward the stop is zeroed.
+    if meas > flex_limit and tq > 0:
+        tq = 0
+        f |= F_STOP_FLEX
+    elif meas < ext_limit and tq < 0:
+        tq = 0
+        f |= F_STOP_EXT
 
-        # 5. Saturate at the present (thermal) limit.
-        lim = self.thermal_limit[leg]
-        if lim < TORQUE_PEAK_MNM:
-            f |= F_THERMAL
-        if tq > lim:
-            tq = lim
-            f |= F_SATURATED
-        elif tq < -lim:
-            tq = -lim
-            f |= F_SATURATED
+    # 5. Saturate at the present (thermal) limit.
+    lim = thermal_limit[leg]
+    if lim < TORQUE_PEAK_MNM:
+        f |= F_THERMAL
+    if tq > lim:
+        tq = lim
+        f |= F_SATURATED
+    elif tq < -lim:
+        tq = -lim
+        f |= F_SATURATED
 
-        # 6. I^2t update with the commanded torque.  |tq| >> 3 <= 19000, square <= 3.61e8,
-        # |s - e| <= 3.61e8: all < 2**30.
-        a = tq >> _TQ_SHIFT if tq >= 0 else (-tq) >> _TQ_SHIFT
-        e = self.thermal_e[leg]
-        e += (a * a - e + (1 << (THERMAL_SHIFT - 1))) >> THERMAL_SHIFT
-        self.thermal_e[leg] = e
-        if e <= THERMAL_E_TAPER:
-            lim = TORQUE_PEAK_MNM
-        elif e >= THERMAL_E_CONT:
-            lim = TORQUE_CONT_MNM
-        else:
-            # (e - taper) < 2**22 -> Q15 fraction; span*frac split-multiplied like mul_q15
-            # (span = 110100 < 2**17, frac <= 2**15: 110100 * 32768 = 3.6e9 would overflow).
-            u = (e - THERMAL_E_TAPER) >> _TAPER_TO_Q15
-            p = (_TAPER_SPAN >> 15) * u + (((_TAPER_SPAN & 0x7FFF) * u) >> 15)
-            lim = TORQUE_PEAK_MNM - p
-        self.thermal_limit[leg] = lim
+    # 6. I^2t update with the commanded torque.  |tq| >> 3 <= 19000, square <= 3.61e8,
+    # |s - e| <= 3.61e8: all < 2**30.
+    a = tq >> _TQ_SHIFT if tq >= 0 else (-tq) >> _TQ_SHIFT
+    e = thermal_e[leg]
+    e += (a * a - e + (1 << (THERMAL_SHIFT - 1))) >> THERMAL_SHIFT
+    thermal_e[leg] = e
+    if e <= THERMAL_E_TAPER:
+        lim = TORQUE_PEAK_MNM
+    elif e >= THERMAL_E_CONT:
+        lim = TORQUE_CONT_MNM
+    else:
+        # (e - taper) < 2**22 -> Q15 fraction; span*frac split-multiplied like mul_q15
+        # (span = 110100 < 2**17, frac <= 2**15: 110100 * 32768 = 3.6e9 would overflow).
+        u = (e - THERMAL_E_TAPER) >> _TAPER_TO_Q15
+        p = (_TAPER_SPAN >> 15) * u + (((_TAPER_SPAN & 0x7FFF) * u) >> 15)
+        lim = TORQUE_PEAK_MNM - p
+    thermal_limit[leg] = lim
 
-        s = FLAG_SHIFT * leg
-        self.flags = (self.flags & ~(0xFF << s)) | (f << s)
-        self.last[leg] = tq
-        return tq
+    s = FLAG_SHIFT * leg
+    io[IO_FLAGS] = (io[IO_FLAGS] & ~(0xFF << s)) | (f << s)
+    last[leg] = tq
+    io[IO_TAU] = tq
+    return tq

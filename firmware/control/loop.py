@@ -68,6 +68,17 @@ LF_OVERRUN = const(0x1000)  # = supervisor.T_OVERRUN
 
 _OVERRUN_US = const(1000)
 
+# firmware/control/controller.py IO_* (the controller's io buffer), as local consts: a module
+# attribute costs two dictionary lookups per use; test_slots checks that they match
+_IO_LEG = const(0)
+_IO_KP = const(1)
+_IO_KD = const(2)
+_IO_REF = const(3)
+_IO_VREF = const(4)
+_IO_MEAS = const(5)
+_IO_VMEAS = const(6)
+_IO_FLAGS = const(9)
+
 
 # Set-point blend after a parameter set took over in a chair state (docs/fsm.md "When a new
 # parameter set takes effect"): smoothstep h(u) = 3u^2 - 2u^3 in Q14, so every product stays
@@ -158,9 +169,16 @@ class Loop:
         self._sup_post = self.sup.post
         self._sup_gate = self.sup.gate_forward
         self._sup_hold = self.sup.capture_hold
-        self._torque = self.ctl.torque
         self._gate = self.gate.apply
-        self._sample = spline.sample
+        # the two kernels of step 5/6 (viper where the runtime has it, else the plain twins)
+        # and the controller's buffers they work on
+        self._sample = spline.sample_io
+        ctl = self.ctl
+        self._torque = ctl.kernel
+        self._pd_io = ctl.io
+        self._ctl_te = ctl.thermal_e
+        self._ctl_tl = ctl.thermal_limit
+        self._ctl_last = ctl.last
 
     # ------------------------------------------------------------------ background
     def stage_params(self, values):
@@ -336,17 +354,22 @@ class Loop:
         plan = fsm.plan
         t = fsm.t_ms
 
-        # 5./6. per leg: reference from the spline (or set point), P or PD, saturation
+        # 5./6. per leg: reference from the spline (or set point), P or PD, saturation.  The
+        # spline sample and the PD are one kernel call each (firmware/kernels.py): the PD's
+        # inputs go straight into the controller's io buffer.
+        pd = self._pd_io
+        traj = plan.traj
         for leg in range(2):
             role = 0 if leg == swing else 1
             k = state * 2 + role
-            n = plan.traj[k * 2 + 1]
+            n = traj[k * 2 + 1]
             if state == F.FAULT:
                 ref[0] = sup.hold_ref[leg]
                 ref[1] = 0
                 kd = plan.kd[k]
             elif n:
-                self._sample(plan.coef, plan.traj[k * 2], n, t, ref)
+                ref[0] = t
+                self._sample(plan.coef, traj[k * 2], n, ref)
                 kd = plan.kd[k]
             else:
                 ref[0] = plan.setpoint[k]
@@ -354,8 +377,14 @@ class Loop:
                     ref[0] = self._blend(leg, ref[0])
                 ref[1] = 0
                 kd = 0
-            tau = self._torque(leg, plan.kp[k], kd, ref[0], ref[1],
-                               meas[M_HIP_L + leg], meas[M_HIP_VEL_L + leg])
+            pd[_IO_LEG] = leg
+            pd[_IO_KP] = plan.kp[k]
+            pd[_IO_KD] = kd
+            pd[_IO_REF] = ref[0]
+            pd[_IO_VREF] = ref[1]
+            pd[_IO_MEAS] = meas[M_HIP_L + leg]
+            pd[_IO_VMEAS] = meas[M_HIP_VEL_L + leg]
+            tau = self._torque(pd, self._ctl_te, self._ctl_tl, self._ctl_last)
             if (sup.torque_off >> leg) & 1:
                 tau = 0             # no drive, or no trustworthy hip angle: nothing to command
             out[O_TAU_L + leg] = tau
@@ -368,7 +397,7 @@ class Loop:
         out[O_SWING] = swing
         # supervisor after control: reference continuity, saturation, knee-unlock cross-check
         # (may override O_KNEE_CMD to lock), one-shot cue in O_CUE
-        self._sup_post(out, self.ctl.flags, fsm)
+        self._sup_post(out, pd[_IO_FLAGS], fsm)
         # knee-unlock gate: an unlock waits for evidence that its leg is unloaded; one that
         # waited too long stays locked and trips (FAULT holds the double-support posture)
         self._gate(out, meas, fsm)

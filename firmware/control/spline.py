@@ -24,6 +24,7 @@ except ImportError:  # pragma: no cover - only while fixed.py does not exist
         return -r if a < 0 else r
 
 from firmware.compat import const
+from firmware import kernels as _K
 
 # --- bank layout --------------------------------------------------------------------------
 # One piece = PIECE_WORDS ints:
@@ -328,3 +329,14 @@ def sample(coef, offset, npieces, t_ms, out):
     acc = coef[e + 1] + mul_q15(acc, u)
     out[1] = coef[e] + mul_q15(acc, u)
     return 1
+
+
+def sample_io_plain(coef, offset, npieces, io):
+    """sample() with t_ms in io[0] on entry and the angle / rate out in io[0], io[1]: the
+    4-argument form of the viper kernel (kernels.spline_sample), which the tick calls."""
+    if npieces <= 0:
+        return 0
+    return sample(coef, offset, npieces, io[0], io)
+
+
+sample_io = _K.spline_sample or sample_io_plain

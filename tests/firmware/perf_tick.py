@@ -647,8 +647,8 @@ def profile(costs):
     loop._fsm_step = _wrap(acc, ix["fsm"], loop.fsm.step)[3]
     loop._hw_actuate = _wrap(acc, ix["actuators"], hw.actuate)[1]
     loop._hw_log = _wrap(acc, ix["log"], hw.log)[1]
-    loop._sample = _wrap(acc, ix["spline"], loop._sample)[4]
-    loop._torque = _wrap(acc, ix["controller"], loop._torque)[5]
+    loop._sample = _wrap(acc, ix["spline"], loop._sample)[3]
+    loop._torque = _wrap(acc, ix["controller"], loop._torque)[3]
     if hw._link_tick is not None:
         hw._link_tick = _wrap(acc, ix["sensors.link_tick"], hw._link_tick)[0]
     hw._imu_poll = _wrap(acc, ix["sensors.imu"], hw._imu_poll)[0]
@@ -687,6 +687,9 @@ def profile(costs):
     excluded = 0
     kept = 0
     ns = len(STAGES)
+    worst_d = 0
+    worst_at = -1
+    worst_st = [0] * ns
     while n < MAX_TICKS and not (pilot.done and n >= _min_ticks()):
         s.pre_tick()
         for i in range(ns):
@@ -697,6 +700,12 @@ def profile(costs):
         loop.tick()
         d = ticks_diff(ticks_us(), t0)
         _unlock()
+        if d > worst_d and d <= PREEMPTED_US:
+            # the dearest tick so far: its stages (raw, stubs included), for locating it
+            worst_d = d
+            worst_at = n
+            for i in range(ns):
+                worst_st[i] = acc.us[i] - snap_us[i]
         if d > PREEMPTED_US:
             excluded += 1
             for i in range(ns):
@@ -731,6 +740,8 @@ def profile(costs):
                                                 - can_stub / n) / 1000.0
     return {"ticks": n, "ticks_kept": kept, "ticks_excluded_preempted": excluded,
             "stages": res, "tick_total_us_per_tick": total / k,
+            "worst_tick": {"at": worst_at, "us": worst_d,
+                           "stages_raw_us": dict((STAGES[i], worst_st[i]) for i in range(ns))},
             "all_states_visited": s.all_states_visited(),
             "wrapper_ns": {"wrapped_call": wrapped_ns, "plain_call": plain_ns,
                            "inside_window": inside_ns}}

@@ -181,3 +181,72 @@ def test_counts_mdeg_plain_against_fixed_and_viper_equals_plain():
                 if K.counts_mdeg is not None:
                     assert K.counts_mdeg(c, zero, sign) == p
                 c += 7 if zero else 1
+
+
+def test_spline_sample_viper_equals_plain():
+    # banks built by the background code (gait.build on the defaults), sampled at every ms of
+    # every trajectory and outside it; the kernel's form (t in io[0]) against sample()
+    from firmware.control import gait, spline
+    from firmware import params as P
+
+    plan = gait.GaitPlan()
+    gait.build(P.defaults(), plan)
+    ref = array("i", [0, 0])
+    io = array("i", [0, 0])
+    kern = K.spline_sample
+    checked = 0
+    for k in range(len(plan.traj) // 2):
+        off = plan.traj[k * 2]
+        n = plan.traj[k * 2 + 1]
+        if not n:
+            continue
+        t = -20
+        while t < 4000:
+            spline.sample(plan.coef, off, n, t, ref)
+            io[0] = t
+            assert spline.sample_io_plain(plan.coef, off, n, io) == 1
+            assert io[0] == ref[0] and io[1] == ref[1]
+            if kern is not None:
+                io[0] = t
+                io[1] = 0
+                assert kern(plan.coef, off, n, io) == 1
+                assert io[0] == ref[0] and io[1] == ref[1], (k, t)
+            checked += 1
+            t += 7
+    assert checked > 1000
+
+
+def test_pd_torque_viper_equals_plain():
+    # the controller's plain twin (torque_io) against the kernel on random inputs, with the
+    # thermal state carried along on both sides (saturation, derating and the clamps included)
+    from firmware.control import controller as C
+
+    rng = _Lcg(7)
+    io_a = array("i", [0] * C.IO_WORDS)
+    io_b = array("i", [0] * C.IO_WORDS)
+    st_a = [array("i", [0, 0]), array("i", [C.TORQUE_PEAK_MNM] * 2), array("i", [0, 0])]
+    st_b = [array("i", [0, 0]), array("i", [C.TORQUE_PEAK_MNM] * 2), array("i", [0, 0])]
+    for io in (io_a, io_b):
+        io[C.IO_EXT] = C.HARD_STOP_EXT_MDEG + C.ENVELOPE_MARGIN_MDEG
+        io[C.IO_FLEX] = C.HARD_STOP_FLEX_MDEG - C.ENVELOPE_MARGIN_MDEG
+    for i in range(6000):
+        leg = i & 1
+        big = (i >> 4) & 3 == 0          # every 4th block of 16: out-of-range inputs
+        vals = (leg,
+                rng.i32() % (200000 if big else 20000) - (50000 if big else 0),
+                rng.i32() % (200000 if big else 2000) - (50000 if big else 0),
+                rng.i32() % 400000 - 150000,
+                rng.i32() % 3000000 - 1500000 if big else rng.i32() % 600000 - 300000,
+                rng.i32() % 900000 - 450000 if big else rng.i32() % 200000 - 60000,
+                rng.i32() % 3000000 - 1500000 if big else rng.i32() % 600000 - 300000)
+        for io in (io_a, io_b):
+            for j in range(7):
+                io[j] = vals[j]
+        ta = C.torque_io(io_a, st_a[0], st_a[1], st_a[2])
+        if K.pd_torque is None:
+            continue
+        tb = K.pd_torque(io_b, st_b[0], st_b[1], st_b[2])
+        assert ta == tb, (i, vals)
+        assert io_a[C.IO_FLAGS] == io_b[C.IO_FLAGS] and io_a[C.IO_TAU] == io_b[C.IO_TAU]
+        for x, y in zip(st_a, st_b):
+            assert x[0] == y[0] and x[1] == y[1]
