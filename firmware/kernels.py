@@ -65,14 +65,15 @@ def counts_mdeg(c: int, zero: int, sign: int) -> int:
 def spline_sample(coef: ptr32, offset: int, npieces: int, io: ptr32) -> int:
     # firmware/control/spline.py sample() step for step, t_ms in io[0] on entry, angle and rate
     # out in io[0], io[1] (4 arguments: the most a viper function takes on every port).
-    # Signed words are sign-extended from bit 31: a ptr32 load is zero-extended on 64-bit
-    # machine words and sign-extended on 32-bit ones.
+    # Signed words are sign-extended from bit 31 as (v ^ h) - h, h = 1 << 31: a ptr32 load is
+    # zero-extended on 64-bit machine words and sign-extended on 32-bit ones, where the same
+    # expression gives v back.  h is shifted at run time: a literal 2**31 is no machine int on a
+    # 32-bit board (it compiles to an object there).
     if npieces <= 0:
         return 0
-    sxm = -1 << 31
-    t = io[0]
-    if (t >> 31) & 1:
-        t |= sxm
+    h = 1
+    h <<= 31
+    t = (io[0] ^ h) - h
     if t < 0:
         t = 0
     base = offset
@@ -98,9 +99,7 @@ def spline_sample(coef: ptr32, offset: int, npieces: int, io: ptr32) -> int:
         else:
             lo_k = base + 7       # e0 .. e3
             k = base + 10
-        acc = coef[k]
-        if (acc >> 31) & 1:
-            acc |= sxm
+        acc = (coef[k] ^ h) - h
         while k > lo_k:
             k -= 1
             # acc = coef[k] + mul_q15(acc, u), firmware/fixed.py's split multiply
@@ -111,10 +110,7 @@ def spline_sample(coef: ptr32, offset: int, npieces: int, io: ptr32) -> int:
             r = (m >> 15) * u + (lo >> 15) + ((lo >> 14) & 1)
             if acc < 0:
                 r = 0 - r
-            c = coef[k]
-            if (c >> 31) & 1:
-                c |= sxm
-            acc = c + r
+            acc = ((coef[k] ^ h) - h) + r
         io[j] = acc
         j += 1
     return 1
@@ -122,29 +118,16 @@ def spline_sample(coef: ptr32, offset: int, npieces: int, io: ptr32) -> int:
 @micropython.viper
 def pd_torque(io: ptr32, thermal_e: ptr32, thermal_limit: ptr32, last: ptr32) -> int:
     # firmware/control/controller.py torque_io() step for step (the layout of io is there)
-    sxm = -1 << 31
+    h = 1
+    h <<= 31                  # sign extension as in spline_sample
     leg = io[0]
-    kp = io[1]
-    if (kp >> 31) & 1:
-        kp |= sxm
-    kd = io[2]
-    if (kd >> 31) & 1:
-        kd |= sxm
-    ref = io[3]
-    if (ref >> 31) & 1:
-        ref |= sxm
-    vref = io[4]
-    if (vref >> 31) & 1:
-        vref |= sxm
-    meas = io[5]
-    if (meas >> 31) & 1:
-        meas |= sxm
-    vmeas = io[6]
-    if (vmeas >> 31) & 1:
-        vmeas |= sxm
-    ext = io[7]
-    if (ext >> 31) & 1:
-        ext |= sxm
+    kp = (io[1] ^ h) - h
+    kd = (io[2] ^ h) - h
+    ref = (io[3] ^ h) - h
+    vref = (io[4] ^ h) - h
+    meas = (io[5] ^ h) - h
+    vmeas = (io[6] ^ h) - h
+    ext = (io[7] ^ h) - h
     flex = io[8]
     f = 0
     if kp < 0 or kp > 100000 or kd < 0 or kd > 100000:
