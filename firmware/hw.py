@@ -21,6 +21,7 @@ from firmware.drivers import sdlog as SD
 from firmware.drivers import feedback as FB
 from firmware.drivers import battery as BAT
 from firmware.control import supervisor as SV
+from firmware import kernels as _K
 
 # Encoder order in `encoders`.
 HIP_L = const(0)
@@ -151,6 +152,29 @@ _SV_SF_KNEE_LOCK_L = const(0x2000)
 _SV_SF_KNEE_WARN = const(0x20000)
 _SV_SF_LOG = const(0x40000)
 _SV_SF_PILOT = const(0x80000)
+
+
+def gather_plain(dst, src, pairs, n):
+    """dst[pairs[2i]] = src[pairs[2i + 1]] for i < n: the plain twin of kernels.gather."""
+    i = 0
+    while i < n:
+        dst[pairs[2 * i]] = src[pairs[2 * i + 1]]
+        i += 1
+
+
+# The log record's fields copied from meas[] and out[] (record index, source index), as bytes
+# for the gather kernel
+_LOG_FROM_MEAS = bytes((
+    _SD_I_HIP_L, _L_M_HIP_L, _SD_I_HIP_R, _L_M_HIP_R, _SD_I_KNEE_L, _L_M_KNEE_L,
+    _SD_I_KNEE_R, _L_M_KNEE_R, _SD_I_PITCH, _L_M_PITCH,
+    _SD_I_DRIVE_POS_L, _L_M_DRV_POS_L, _SD_I_DRIVE_POS_R, _L_M_DRV_POS_R,
+    _SD_I_DRIVE_VEL_L, _L_M_HIP_VEL_L, _SD_I_DRIVE_VEL_R, _L_M_HIP_VEL_R,
+    _SD_I_DRIVE_TORQUE_L, _L_M_DRV_TQ_L, _SD_I_DRIVE_TORQUE_R, _L_M_DRV_TQ_R))
+N_LOG_FROM_MEAS = const(11)
+_LOG_FROM_OUT = bytes((
+    _SD_I_HIP_REF_L, _L_O_REF_L, _SD_I_HIP_REF_R, _L_O_REF_R,
+    _SD_I_TORQUE_CMD_L, _L_O_TAU_L, _SD_I_TORQUE_CMD_R, _L_O_TAU_R))
+N_LOG_FROM_OUT = const(4)
 
 
 def _check_copies():
@@ -293,6 +317,7 @@ class DriverHw:
         self._pop = link.pop_event if link is not None else None
         self._link_tick = link.tick if link is not None else None
         self._bat_tick = battery.tick if battery is not None else None
+        self._gather = _K.gather or gather_plain
 
     def attach(self, loop):
         self.loop = loop
@@ -478,30 +503,17 @@ class DriverHw:
 
     def log(self, loop):
         r = self.rec
-        meas = loop.meas
-        out = loop.out
         fsm = loop.fsm
         r[_SD_I_TICK] = loop.ticks
         r[_SD_I_TIME_MS] = fsm.t_ms
         r[_SD_I_STATE] = fsm.state
         r[_SD_I_SWING] = fsm.swing
-        r[_SD_I_KNEE_LOCK_L] = self.knees[0].lock_state
-        r[_SD_I_KNEE_LOCK_R] = self.knees[1].lock_state
-        r[_SD_I_HIP_L] = meas[_L_M_HIP_L]
-        r[_SD_I_HIP_R] = meas[_L_M_HIP_R]
-        r[_SD_I_KNEE_L] = meas[_L_M_KNEE_L]
-        r[_SD_I_KNEE_R] = meas[_L_M_KNEE_R]
-        r[_SD_I_PITCH] = meas[_L_M_PITCH]
-        r[_SD_I_HIP_REF_L] = out[_L_O_REF_L]
-        r[_SD_I_HIP_REF_R] = out[_L_O_REF_R]
-        r[_SD_I_TORQUE_CMD_L] = out[_L_O_TAU_L]
-        r[_SD_I_TORQUE_CMD_R] = out[_L_O_TAU_R]
-        r[_SD_I_DRIVE_POS_L] = meas[_L_M_DRV_POS_L]
-        r[_SD_I_DRIVE_POS_R] = meas[_L_M_DRV_POS_R]
-        r[_SD_I_DRIVE_VEL_L] = meas[_L_M_HIP_VEL_L]
-        r[_SD_I_DRIVE_VEL_R] = meas[_L_M_HIP_VEL_R]
-        r[_SD_I_DRIVE_TORQUE_L] = meas[_L_M_DRV_TQ_L]
-        r[_SD_I_DRIVE_TORQUE_R] = meas[_L_M_DRV_TQ_R]
+        knees = self.knees
+        r[_SD_I_KNEE_LOCK_L] = knees[0].lock_state
+        r[_SD_I_KNEE_LOCK_R] = knees[1].lock_state
+        # the measurement and output fields: two kernel calls instead of 15 stores
+        self._gather(r, loop.meas, _LOG_FROM_MEAS, N_LOG_FROM_MEAS)
+        self._gather(r, loop.out, _LOG_FROM_OUT, N_LOG_FROM_OUT)
         r[_SD_I_TICK_US] = self.tick_us
         r[_SD_I_BUTTONS] = self.link.held if self.link is not None else 0
         r[_SD_I_EVENT] = self._last_event

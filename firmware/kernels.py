@@ -235,6 +235,14 @@ def pd_torque(io: ptr32, thermal_e: ptr32, thermal_limit: ptr32, last: ptr32) ->
     return tq
 
 @micropython.viper
+def gather(dst: ptr32, src: ptr32, pairs: ptr8, n: int):
+    # dst[pairs[2i]] = src[pairs[2i + 1]] for i < n: firmware/hw.py gather_plain
+    i = 0
+    while i < n:
+        dst[pairs[2 * i]] = src[pairs[2 * i + 1]]
+        i += 1
+
+@micropython.viper
 def pack_record(buf: ptr8, off: int, rec: ptr32):
     # fields 0, 1: int32
     v = rec[0]
@@ -346,6 +354,7 @@ angle_word = None
 counts_mdeg = None
 spline_sample = None
 pd_torque = None
+gather = None
 pack_record = None
 atan2_mdeg = None
 
@@ -361,6 +370,7 @@ if HAVE_VIPER:
     counts_mdeg = _ns["counts_mdeg"]
     spline_sample = _ns["spline_sample"]
     pd_torque = _ns["pd_torque"]
+    gather = _ns["gather"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]
     _ns = None

@@ -18,6 +18,8 @@
 #   background  worst single background() call, gait.build() and stage_params() after a
 #               parameter push, allocation per tick and heap high-water.
 #   calib       misc_pystone: a fixed integer / attribute / call / array workload, for rescaling.
+#   kernels     each viper kernel against its plain twin on this runtime: [cases, mismatches]
+#               (the emulated boards' bit-for-bit check; test_kernels.py does it under pytest).
 #
 # A last argument "plain" runs with the viper kernels switched off (firmware/kernels.py): the
 # plain twins only, as on the WebAssembly port, so the kernels' gain is measured in one run.
@@ -547,6 +549,13 @@ class _Timed:
         self.acc.calls[self.k] += 1
         return r
 
+    def w3(self, a, b, c):
+        t0 = ticks_us()
+        r = self.fn(a, b, c)
+        self.acc.us[self.k] += ticks_diff(ticks_us(), t0)
+        self.acc.calls[self.k] += 1
+        return r
+
     def w4(self, a, b, c, d):
         t0 = ticks_us()
         r = self.fn(a, b, c, d)
@@ -571,7 +580,7 @@ class _Timed:
 
 def _wrap(acc, k, fn):
     t = _Timed(acc, k, fn)
-    return t.w0, t.w1, t.w2, t.w4, t.w5, t.w7
+    return t.w0, t.w1, t.w2, t.w4, t.w5, t.w7, t.w3
 
 
 class _Proxy:
@@ -630,7 +639,7 @@ class _CueProxy:
 
 STAGES = ("events", "sensors", "sensors.link_tick", "sensors.encoders", "sensors.imu",
           "sensors.knees", "fsm", "spline", "controller", "actuators", "actuators.can_drives",
-          "actuators.cue", "log", "log.sdlog")
+          "actuators.cue", "log", "log.sdlog", "supervisor.pre", "supervisor.post", "knee_gate")
 
 
 PREEMPTED_US = 1000
@@ -649,6 +658,9 @@ def profile(costs):
     loop._hw_log = _wrap(acc, ix["log"], hw.log)[1]
     loop._sample = _wrap(acc, ix["spline"], loop._sample)[3]
     loop._torque = _wrap(acc, ix["controller"], loop._torque)[3]
+    loop._sup_pre = _wrap(acc, ix["supervisor.pre"], loop._sup_pre)[6]
+    loop._sup_post = _wrap(acc, ix["supervisor.post"], loop._sup_post)[6]
+    loop._gate = _wrap(acc, ix["knee_gate"], loop._gate)[6]
     if hw._link_tick is not None:
         hw._link_tick = _wrap(acc, ix["sensors.link_tick"], hw._link_tick)[0]
     hw._imu_poll = _wrap(acc, ix["sensors.imu"], hw._imu_poll)[0]
@@ -874,6 +886,75 @@ def background_and_heap(repeats=3):
             "heap_before_session_bytes": heap0}
 
 
+# ------------------------------------------------------------------ kernels on this runtime
+def kernels_equal():
+    """Each viper kernel against its plain twin on this runtime (the emulated boards have no
+    pytest; tests/firmware/test_kernels.py is the same check on unix and CPython): counts of
+    compared cases and of mismatches per kernel."""
+    from firmware.drivers import as5048a as ENC
+    from firmware.control import spline
+    from firmware.control import controller as C
+    out = {}
+    if K.angle_word is None:
+        return {"have_viper": False}
+    rx = bytearray(2)
+    bad = 0
+    for w in range(0x10000):
+        rx[0] = w >> 8
+        rx[1] = w & 0xFF
+        if K.angle_word(rx) != ENC.angle_word_plain(rx):
+            bad += 1
+    out["angle_word"] = [0x10000, bad]
+    bad = n = 0
+    for zero in (0, 5000, 16383):
+        for sign in (1, -1):
+            for c in range(0, 16384, 3):
+                n += 1
+                if K.counts_mdeg(c, zero, sign) != ENC.counts_mdeg_plain(c, zero, sign):
+                    bad += 1
+    out["counts_mdeg"] = [n, bad]
+    plan = gait.GaitPlan()
+    gait.build(P.defaults(), plan)
+    ref = array("i", [0, 0])
+    io = array("i", [0, 0])
+    bad = n = 0
+    for k in range(len(plan.traj) // 2):
+        off = plan.traj[k * 2]
+        m = plan.traj[k * 2 + 1]
+        if not m:
+            continue
+        for t in range(-20, 4000, 13):
+            spline.sample(plan.coef, off, m, t, ref)
+            io[0] = t
+            K.spline_sample(plan.coef, off, m, io)
+            n += 1
+            if io[0] != ref[0] or io[1] != ref[1]:
+                bad += 1
+    out["spline_sample"] = [n, bad]
+    ia = array("i", [0] * C.IO_WORDS)
+    ib = array("i", [0] * C.IO_WORDS)
+    sa = [array("i", [0, 0]), array("i", [C.TORQUE_PEAK_MNM] * 2), array("i", [0, 0])]
+    sb = [array("i", [0, 0]), array("i", [C.TORQUE_PEAK_MNM] * 2), array("i", [0, 0])]
+    for x in (ia, ib):
+        x[C.IO_EXT] = C.HARD_STOP_EXT_MDEG + C.ENVELOPE_MARGIN_MDEG
+        x[C.IO_FLEX] = C.HARD_STOP_FLEX_MDEG - C.ENVELOPE_MARGIN_MDEG
+    seed = 7
+    bad = 0
+    for i in range(3000):
+        for j in range(1, 7):
+            seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
+            v = (seed >> 8) % 900000 - 450000 if j != 1 and j != 2 else (seed >> 8) % 120000 - 10000
+            ia[j] = v
+            ib[j] = v
+        ia[0] = ib[0] = i & 1
+        ta = C.torque_io(ia, sa[0], sa[1], sa[2])
+        tb = K.pd_torque(ib, sb[0], sb[1], sb[2])
+        if ta != tb or ia[C.IO_FLAGS] != ib[C.IO_FLAGS] or sa[0][i & 1] != sb[0][i & 1]:
+            bad += 1
+    out["pd_torque"] = [3000, bad]
+    return out
+
+
 def main(argv):
     global SESSION
     if argv[-1] == "plain":
@@ -899,6 +980,8 @@ def main(argv):
         out["profile"] = profile(costs)
     elif mode == "background":
         out["background"] = background_and_heap()
+    elif mode == "kernels":
+        out["kernels_equal"] = kernels_equal()
     elif mode == "calib":
         out["calibration"] = calib()
     else:

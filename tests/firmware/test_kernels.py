@@ -250,3 +250,20 @@ def test_pd_torque_viper_equals_plain():
         assert io_a[C.IO_FLAGS] == io_b[C.IO_FLAGS] and io_a[C.IO_TAU] == io_b[C.IO_TAU]
         for x, y in zip(st_a, st_b):
             assert x[0] == y[0] and x[1] == y[1]
+
+
+def test_gather_viper_equals_plain_and_the_log_maps():
+    from firmware import hw as HW
+
+    rng = _Lcg(3)
+    src = array("i", [rng.i32() >> 1 for _ in range(16)])
+    for pairs, n in ((HW._LOG_FROM_MEAS, HW.N_LOG_FROM_MEAS), (HW._LOG_FROM_OUT, HW.N_LOG_FROM_OUT)):
+        assert len(pairs) == 2 * n
+        a = array("i", [-1] * SD.N_FIELDS)
+        HW.gather_plain(a, src, pairs, n)
+        for i in range(n):                       # the map itself, read independently
+            assert a[pairs[2 * i]] == src[pairs[2 * i + 1]]
+        if K.gather is not None:
+            b = array("i", [-1] * SD.N_FIELDS)
+            K.gather(b, src, pairs, n)
+            assert list(a) == list(b)
