@@ -473,13 +473,21 @@ class Supervisor:
                     live |= T_TORQUE
                     vleg = leg
                     vval = tq
-                best = 0x3FFFFFFF
-                for k in range(2, 5):
-                    e = tq - tq_ring[leg * _TQ_RING + ((tq_i - k) & _TQ_MASK)]
-                    if e < 0:
-                        e = -e
-                    if e < best:
-                        best = e
+                # the closest of the commands 2, 3 and 4 ticks back (written out: no loop)
+                r0 = leg * _TQ_RING
+                best = tq - tq_ring[r0 + ((tq_i - 2) & _TQ_MASK)]
+                if best < 0:
+                    best = -best
+                e = tq - tq_ring[r0 + ((tq_i - 3) & _TQ_MASK)]
+                if e < 0:
+                    e = -e
+                if e < best:
+                    best = e
+                e = tq - tq_ring[r0 + ((tq_i - 4) & _TQ_MASK)]
+                if e < 0:
+                    e = -e
+                if e < best:
+                    best = e
                 if best > TORQUE_FOLLOW_MNM:
                     n = tqf_ms[leg] + 1
                     tqf_ms[leg] = n
@@ -612,7 +620,8 @@ class Supervisor:
             warn |= W_CAN
 
         # --- latch, decide ------------------------------------------------------------------------
-        self._raise(live, st, vleg, vval)
+        if live & ~self.trips:         # (the test _raise() starts with: no call on quiet ticks)
+            self._raise(live, st, vleg, vval)
         live |= self._post_live
         self.live = live
         self.warn = warn | self.params_note
@@ -687,22 +696,27 @@ class Supervisor:
         st = fsm.state
         live = 0
         i = self._tq_i
+        active = _ACTIVE[st]
+        prev_ref = self._prev_ref
+        ref_ok = self._ref_ok
+        tq = self._tq
+        sat_ms = self._sat_ms
         for leg in range(2):
             r = out[_O_REF_L + leg]
-            if _ACTIVE[st] and self._ref_ok[leg]:
-                d = r - self._prev_ref[leg]
+            if active and ref_ok[leg]:
+                d = r - prev_ref[leg]
                 if d > REF_STEP_MAX_MDEG or d < -REF_STEP_MAX_MDEG:
                     live |= T_TRAJ
-            self._prev_ref[leg] = r
-            self._ref_ok[leg] = 1
-            self._tq[leg * _TQ_RING + i] = out[_O_TAU_L + leg]
+            prev_ref[leg] = r
+            ref_ok[leg] = 1
+            tq[leg * _TQ_RING + i] = out[_O_TAU_L + leg]
             if (ctl_flags >> (8 * leg)) & 1:
-                n = self._sat_ms[leg] + 1
-                self._sat_ms[leg] = n
+                n = sat_ms[leg] + 1
+                sat_ms[leg] = n
                 if n > SAT_MS:
                     live |= T_TORQUE
             else:
-                self._sat_ms[leg] = 0
+                sat_ms[leg] = 0
         self._tq_i = (i + 1) & _TQ_MASK
         if self._tq_n < _TQ_RING:
             self._tq_n += 1
@@ -715,7 +729,8 @@ class Supervisor:
         if bad:
             out[_O_KNEE_CMD] = kc | bad
             live |= T_KNEE_GUARD
-        self._raise(live, st, -1, 0)
+        if live & ~self.trips:
+            self._raise(live, st, -1, 0)
         self._post_live = live
         out[_O_CUE] = self.cue
         self.cue = 0

@@ -348,14 +348,11 @@ class MPU9250:
             self.flags |= F_MISALIGNED
             self._fifo_reset_start()
             return self._no_packet()
-        t = self._tp
+        # the burst's command bytes (address, then zeros) are set once in __init__ and never
+        # written: no per-packet loop clearing them
         r = self._rp
-        i = 1
-        while i <= plen:
-            t[i] = 0
-            i += 1
         self._cs(0)
-        self._wr(t, r)
+        self._wr(self._tp, r)
         self._cs(1)
         if not self._accept(r):
             self.corrupt += 1
