@@ -499,7 +499,8 @@ class DriverHw:
             c = out[_L_O_CUE]
             if c:
                 cue.cue(c)          # supervisor cue (low battery, pilot lost, refused, fault)
-            cue.tick()
+            if cue.current:
+                cue.tick()          # (tick() does nothing while no pattern plays: no call)
 
     def log(self, loop):
         r = self.rec

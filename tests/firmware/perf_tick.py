@@ -636,6 +636,13 @@ class _CueProxy:
     def cue(self, code):
         return self._cue.cue(code)
 
+    def stop(self):
+        return self._cue.stop()
+
+    @property
+    def current(self):
+        return self._cue.current
+
 
 STAGES = ("events", "sensors", "sensors.link_tick", "sensors.encoders", "sensors.imu",
           "sensors.knees", "fsm", "spline", "controller", "actuators", "actuators.can_drives",
