@@ -235,6 +235,44 @@ def pd_torque(io: ptr32, thermal_e: ptr32, thermal_limit: ptr32, last: ptr32) ->
     return tq
 
 @micropython.viper
+def tpdo2_mdeg(d: ptr8, k: ptr32, pos: ptr32, vel: ptr32) -> int:
+    # firmware/drivers/can_drive.py tpdo2_mdeg_plain step for step: TPDO2 = position, velocity
+    # (INTEGER32 each, little endian) -> mdeg, mdeg/s into pos[leg], vel[leg]; k = [num, den,
+    # lim, leg].  Returns bit 0 / bit 1 set where the position / velocity was out of range
+    # (that value is not written).
+    num = k[0]
+    den = k[1]
+    lim = k[2]
+    leg = k[3]
+    half = den >> 1
+    bad = 0
+    i = 0
+    while i < 2:
+        o = i * 4
+        b3 = d[o + 3]
+        if b3 >= 0x40 and b3 < 0xC0:
+            bad |= 1 << i
+        else:
+            hi = b3
+            if b3 & 0x80:
+                hi = b3 - 256
+            v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | (hi << 24)
+            if v > lim or v < 0 - lim:
+                bad |= 1 << i
+            else:
+                v *= num
+                if v >= 0:
+                    v = (v + half) // den
+                else:
+                    v = 0 - ((half - v) // den)
+                if i == 0:
+                    pos[leg] = v
+                else:
+                    vel[leg] = v
+        i += 1
+    return bad
+
+@micropython.viper
 def gather(dst: ptr32, src: ptr32, pairs: ptr8, n: int):
     # dst[pairs[2i]] = src[pairs[2i + 1]] for i < n: firmware/hw.py gather_plain
     i = 0
@@ -355,6 +393,7 @@ counts_mdeg = None
 spline_sample = None
 pd_torque = None
 gather = None
+tpdo2_mdeg = None
 pack_record = None
 atan2_mdeg = None
 
@@ -371,6 +410,7 @@ if HAVE_VIPER:
     spline_sample = _ns["spline_sample"]
     pd_torque = _ns["pd_torque"]
     gather = _ns["gather"]
+    tpdo2_mdeg = _ns["tpdo2_mdeg"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]
     _ns = None

@@ -18,6 +18,7 @@
 from array import array
 
 from firmware.compat import const
+from firmware import kernels as _K
 
 # COB-ID function codes (FS §1)
 COB_NMT = const(0x000)
@@ -164,6 +165,42 @@ def _gcd(a, b):
 _PS_OF_LOW7 = bytes([power_state(i) for i in range(128)])
 
 
+def tpdo2_mdeg_plain(d, k, pos, vel):
+    """TPDO2 (FS §7: position actual 6064h, velocity actual 606Ch, INTEGER32 each, little
+    endian) in d[0..7] -> pos[leg] mdeg, vel[leg] mdeg/s, with k = [num, den, lim, leg] (units *
+    num / den, rounded half away from zero).  A value outside +-lim (or whose top byte would not
+    fit a 31-bit small int once shifted: checked first) is not written; returns bit 0 / bit 1 for
+    those.  Plain twin of kernels.tpdo2_mdeg."""
+    num = k[0]
+    den = k[1]
+    lim = k[2]
+    leg = k[3]
+    half = den >> 1
+    bad = 0
+    i = 0
+    while i < 2:
+        o = i * 4
+        b3 = d[o + 3]
+        if 0x40 <= b3 < 0xC0:
+            bad |= 1 << i
+        else:
+            v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | ((b3 - 256 if b3 & 0x80 else b3) << 24)
+            if v > lim or v < -lim:
+                bad |= 1 << i
+            else:
+                v *= num
+                v = (v + half) // den if v >= 0 else -((half - v) // den)
+                if i == 0:
+                    pos[leg] = v
+                else:
+                    vel[leg] = v
+        i += 1
+    return bad
+
+
+tpdo2_mdeg = _K.tpdo2_mdeg or tpdo2_mdeg_plain
+
+
 def _div_round(a, b):
     """round(a / b) half away from zero, b > 0, ints only."""
     if a >= 0:
@@ -275,6 +312,7 @@ class CanMaster:
         g = _gcd(n, d)
         self._p_num, self._p_den = n // g, d // g
         self._p_lim = _LIM30 // self._p_num
+        self._p_k = array("i", [self._p_num, self._p_den, self._p_lim, 0])   # tpdo2_mdeg's k
 
     # ------------------------------------------------------------------ tick
     def tick(self, torque_l_mNm, torque_r_mNm):
@@ -334,30 +372,11 @@ class CanMaster:
                 got_a[leg] |= 1
                 age[leg] = 0
             elif fn == COB_TPDO2 and dlc >= 8:
-                # _units_to_mdeg() twice, written out
-                num = self._p_num
-                den = self._p_den
-                lim = self._p_lim
-                half = den >> 1
-                i = 0
-                while i < 8:
-                    b3 = d[i + 3]
-                    # the top byte first: 0x40..0xBF would not fit a 31-bit small int once shifted
-                    if 0x40 <= b3 < 0xC0:
-                        leg_flags[leg] |= F_RANGE      # keep the last value
-                    else:
-                        v = (d[i] | (d[i + 1] << 8) | (d[i + 2] << 16)
-                             | ((b3 - 256 if b3 & 0x80 else b3) << 24))
-                        if v > lim or v < -lim:
-                            leg_flags[leg] |= F_RANGE
-                        else:
-                            v *= num
-                            v = (v + half) // den if v >= 0 else -((half - v) // den)
-                            if i == 0:
-                                self.pos_mdeg[leg] = v
-                            else:
-                                self.vel[leg] = v
-                    i += 4
+                # position and velocity -> mdeg, mdeg/s: one kernel call (tpdo2_mdeg_plain)
+                pk = self._p_k
+                pk[3] = leg
+                if tpdo2_mdeg(d, pk, self.pos_mdeg, self.vel):
+                    leg_flags[leg] |= F_RANGE      # the value out of range keeps its last value
                 got_a[leg] |= 2
             else:
                 self._dispatch(leg, fn, dlc)

@@ -959,6 +959,23 @@ def kernels_equal():
         if ta != tb or ia[C.IO_FLAGS] != ib[C.IO_FLAGS] or sa[0][i & 1] != sb[0][i & 1]:
             bad += 1
     out["pd_torque"] = [3000, bad]
+    from firmware.drivers import can_drive as CAN
+    k = array("i", [9, 10, 0x3FFFFFFF // 9, 0])
+    d = bytearray(8)
+    pa = array("i", [0, 0])
+    va = array("i", [0, 0])
+    pb = array("i", [0, 0])
+    vb = array("i", [0, 0])
+    bad = 0
+    for i in range(4000):
+        for j in range(8):
+            seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
+            d[j] = (seed >> 11) & 0xFF
+        k[3] = i & 1
+        if (CAN.tpdo2_mdeg_plain(d, k, pa, va) != K.tpdo2_mdeg(d, k, pb, vb) or pa[0] != pb[0]
+                or pa[1] != pb[1] or va[0] != vb[0] or va[1] != vb[1]):
+            bad += 1
+    out["tpdo2_mdeg"] = [4000, bad]
     return out
 
 

@@ -267,3 +267,47 @@ def test_gather_viper_equals_plain_and_the_log_maps():
             b = array("i", [-1] * SD.N_FIELDS)
             K.gather(b, src, pairs, n)
             assert list(a) == list(b)
+
+
+def _round_half_away(n, d):
+    q = (abs(n) * 2 + d) // (2 * d)
+    return q if n >= 0 else -q
+
+
+def test_tpdo2_plain_against_struct_and_viper_equals_plain():
+    from firmware.drivers import can_drive as CAN
+
+    num, den = 360000, CAN.POS_PER_OUTPUT_REV       # reduced by the gcd like _set_scaling does
+    g = num
+    b_ = den
+    while b_:
+        g, b_ = b_, g % b_
+    num //= g
+    den //= g
+    lim = 0x3FFFFFFF // num
+    rng = _Lcg(11)
+    d = bytearray(8)
+    edges = (0, 1, -1, lim, -lim, lim + 1, -lim - 1, 0x3FFFFFFF, -0x40000000, 12345678, -7654321)
+    for i in range(3000):
+        for j in range(2):
+            if i < len(edges) * len(edges):
+                v = edges[(i // len(edges)) if j == 0 else (i % len(edges))]
+            else:
+                v = rng.i32() >> (rng.u16() & 15)
+            struct.pack_into("<i", d, 4 * j, v)
+        for leg in (0, 1):
+            k = array("i", [num, den, lim, leg])
+            pa = array("i", [-5, -5])
+            va = array("i", [-5, -5])
+            bad = CAN.tpdo2_mdeg_plain(d, k, pa, va)
+            p_raw, v_raw = struct.unpack_from("<ii", d, 0)
+            for bit, raw, arr in ((1, p_raw, pa), (2, v_raw, va)):
+                if -lim <= raw <= lim:
+                    assert not bad & bit and arr[leg] == _round_half_away(raw * num, den)
+                else:
+                    assert bad & bit and arr[leg] == -5
+            if K.tpdo2_mdeg is not None:
+                pb = array("i", [-5, -5])
+                vb = array("i", [-5, -5])
+                assert K.tpdo2_mdeg(d, k, pb, vb) == bad
+                assert list(pa) == list(pb) and list(va) == list(vb)

@@ -35,7 +35,7 @@ def _doc_table():
     """slot -> (work, rate Hz) from the slot table of docs/performance.md §10."""
     rows = {}
     text = DOC.read_text()
-    sec = text[text.index("### 10.1"):]
+    sec = text[text.index("### 10.1 Slot table"):]
     sec = sec[:sec.index("\n### ", 5)]
     for line in sec.splitlines():
         m = re.match(r"\|\s*([0-9, ]+)\s*\|\s*`(\w+)`\s*\|[^|]*\|\s*(\d+)\s*Hz", line)
