@@ -11,6 +11,7 @@ import time
 
 from firmware import params as P
 from hil_bench import scenario as S
+from host_tools import paramfile
 from hil_bench.bench import Bench
 from hil_bench.metrics import Metrics
 from hil_bench.plant.pilot_intent import PilotBehaviour
@@ -42,10 +43,11 @@ def run(scenario, plant=None, seed=None, realtime=False, out="out", ble=None, ca
         if pid < 0:
             raise S.ScenarioError("%s: unknown parameter %r in [params]" % (scenario.source, name))
         vals[pid] = P.from_value(pid, v)
-    bad = P.validate(vals)
-    if bad:
-        raise S.ScenarioError("%s: [params] rejected: %s" % (scenario.source, ", ".join(
-            "%s (%s)" % (P.TABLE[pid][1] if pid >= 0 else "set", P.REASON_NAMES[r]) for pid, r in bad)))
+    problems = paramfile.check(vals, given=set(P.by_name(n) for n in scenario.params))
+    if problems:
+        # the same judgement and wording as `host_tools params check` (docs/parameters.md)
+        raise S.ScenarioError("%s: [params] rejected:\n  %s" % (scenario.source,
+                                                                 "\n  ".join(problems)))
     can_path = os.path.join(out, "can.asc") if can_log else None
     b = Bench(plant=plant, seed=seed, values=vals, realtime=realtime, can_log=can_path,
               can_interface=can_interface)

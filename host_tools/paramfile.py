@@ -217,11 +217,50 @@ def check(values, given=None, base_label="default"):
                             % (shown, value_text(pid, r[5]), unit, allowed_text(pid)))
         elif reason == P.R_INCONSISTENT:
             others = [name_of(p) for p in inconsistent if p != pid]
-            problems.append("%s: inconsistent with %s (cross-parameter rule, see "
-                            "docs/parameters.md)" % (shown, ", ".join(others) or "other values"))
+            why = rule_text(pid, values, inconsistent)
+            problems.append("%s: inconsistent with %s: %s" % (
+                shown, ", ".join(others) or "other values",
+                why or "cross-parameter rule, see docs/parameters.md"))
         else:
             problems.append("%s: %s" % (shown, P.REASON_NAMES[reason]))
     return problems
+
+
+_SEGMENTS = {P.P_THIGH_LENGTH_M: P.THIGH_PER_MILLE, P.P_SHANK_LENGTH_M: P.SHANK_PER_MILLE,
+             P.P_FOOT_LENGTH_M: P.FOOT_PER_MILLE}
+
+
+def rule_text(pid, values, inconsistent):
+    """Why `pid` breaks a cross-parameter rule of firmware/params.py _cross_checks, in words with
+    the numbers (the firmware reports only "inconsistent"; docs/parameters.md lists the rules)."""
+    v = [value_of(p, values[p]) for p in range(P.N_PARAMS)]
+    step = (P.P_STEP_TIME_S, P.P_DOUBLE_STANCE_PCT, P.P_KNEE_LOCK_LEAD_MS)
+    if pid in step and all(p in inconsistent for p in step):
+        ds_ms = v[P.P_STEP_TIME_S] * v[P.P_DOUBLE_STANCE_PCT] * 10
+        return ("double stance lasts step_time_s x double_stance_pct = %.0f ms, shorter than "
+                "knee_lock_lead_ms = %.0f ms: the front knee could not be locked again before "
+                "single stance loads it (seed Sec. 4.6, 4.8)" % (ds_ms, v[P.P_KNEE_LOCK_LEAD_MS]))
+    knee = (P.P_KNEE_LOCK_TIMEOUT_MS, P.P_KNEE_LOCK_LEAD_MS, P.P_KNEE_UNLOCK_LEAD_MS)
+    if pid in knee and all(p in inconsistent for p in knee):
+        return ("knee_lock_timeout_ms = %.0f ms must exceed both knee_lock_lead_ms (%.0f ms) and "
+                "knee_unlock_lead_ms (%.0f ms), or every scheduled clutch change would be "
+                "reported as a knee fault" % (v[P.P_KNEE_LOCK_TIMEOUT_MS],
+                                              v[P.P_KNEE_LOCK_LEAD_MS], v[P.P_KNEE_UNLOCK_LEAD_MS]))
+    segs = [p for p in _SEGMENTS if p in inconsistent and values[p] == 0] \
+        if pid in _SEGMENTS or pid == P.P_PILOT_HEIGHT_M else []
+    if pid in _SEGMENTS:
+        segs = [pid] if pid in segs else []
+    texts = []
+    for seg in segs:
+        r = row(seg)
+        derived = v[P.P_PILOT_HEIGHT_M] * _SEGMENTS[seg] / 1000.0
+        texts.append("%s derived from pilot_height_m = %s m (Appendix A: %.3f x height = %.3f m) "
+                     "is outside the brace range %s..%s m (seed Sec. 2.3): enter the measured "
+                     "%s" % (name_of(seg), value_text(P.P_PILOT_HEIGHT_M,
+                                                      values[P.P_PILOT_HEIGHT_M]),
+                             _SEGMENTS[seg] / 1000.0, derived, value_text(seg, r[4]),
+                             value_text(seg, r[5]), name_of(seg)))
+    return "; ".join(texts)
 
 
 def check_file(path, base=None, base_label="default"):

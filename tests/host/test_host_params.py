@@ -648,3 +648,38 @@ def test_push_reports_staged_or_running_and_waits_for_the_commit(tmp_path, capsy
         assert rc == 0, err
         assert "running (running_seq %d" % h.pset.generation in out
         assert "waiting (--wait-active)" in err
+
+
+def test_inconsistent_says_which_rule_and_why():
+    """Issue 14: a 1.95 m pilot with derived lengths was refused with only "inconsistent".  The
+    seed's brace range (Sec. 2.3: tibia 13.6-21.6 in = 0.345-0.549 m) and Appendix A's shank of
+    0.285 H give 0.556 m at 1.95 m: the message must name the derived length, the range and the
+    way out (enter the measured length)."""
+    from firmware import params as P
+    from host_tools import paramfile as PF
+    v = P.defaults()
+    v[P.P_PILOT_HEIGHT_M] = P.from_value(P.P_PILOT_HEIGHT_M, 1.95)
+    text = "\n".join(PF.check(v))
+    assert "shank_length_m derived from pilot_height_m = 1.95 m" in text
+    assert "0.556 m" in text and "0.345..0.549 m" in text
+    assert "enter the measured shank_length_m" in text
+    v[P.P_SHANK_LENGTH_M] = P.from_value(P.P_SHANK_LENGTH_M, 0.54)
+    assert PF.check(v) == []
+    # the double-stance / lock-lead rule gives the double stance time it computed
+    v = P.defaults()
+    v[P.P_STEP_TIME_S] = P.from_value(P.P_STEP_TIME_S, 1.0)
+    v[P.P_DOUBLE_STANCE_PCT] = P.from_value(P.P_DOUBLE_STANCE_PCT, 10)
+    text = "\n".join(PF.check(v))
+    assert "= 100 ms, shorter than knee_lock_lead_ms = 150 ms" in text
+
+
+def test_bench_scenario_refusal_explains(tmp_path, capsys):
+    """`python -m hil_bench run` with such [params]: exit 2, the same explanation, no traceback."""
+    from hil_bench.__main__ import main
+    sc = tmp_path / "tall.toml"
+    sc.write_text('name = "tall"\n[[step]]\nwhen = "seated"\nafter_ms = 10\nnote = "x"\n'
+                  '[params]\npilot_height_m = 1.95\npilot_mass_kg = 110\n')
+    rc = main(["run", "--scenario", str(sc), "--quiet", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "enter the measured shank_length_m" in err and "Traceback" not in err
