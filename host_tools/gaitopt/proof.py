@@ -199,4 +199,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from host_tools import pipes
+    pipes.run(main)
