@@ -36,7 +36,7 @@ def run(variant, code, timeout=600, image=None, elf=None):
     image: the ROMFS image (default: the firmware image of the variant's board); elf: the
     firmware (default: the variant's, rebuilt if its board definition changed)."""
     board = T.VARIANTS[variant][0]
-    img = image or I.build(board)
+    img = image or I.build(board, frozen=T.is_frozen(variant))
     p = subprocess.Popen(command(variant, img, elf), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE)
     t0 = time.time()

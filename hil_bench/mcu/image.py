@@ -29,9 +29,13 @@ CONTENTS = (
 )
 
 
-def sources(root=T.ROOT):
+def sources(root=T.ROOT, frozen=False):
+    """The files of the image; frozen=True: without firmware/ (a -FROZEN variant has it in its
+    ELF, and /rom comes before the frozen modules on sys.path)."""
     out = []
     for rel, recurse, only in CONTENTS:
+        if frozen and rel == "firmware":
+            continue
         d = root / rel
         files = d.rglob("*.py") if recurse else d.glob("*.py")
         for p in sorted(files):
@@ -43,9 +47,11 @@ def sources(root=T.ROOT):
     return sorted(out)
 
 
-def build(board, root=T.ROOT):
-    """Path of the firmware ROMFS image for a board definition (rebuilt when a source changed)."""
-    return _pack(board, "romfs-" + board, [(rel, (root / rel).read_bytes()) for rel in sources(root)])
+def build(board, root=T.ROOT, frozen=False):
+    """Path of the firmware ROMFS image for a board definition (rebuilt when a source changed);
+    frozen=True: the image of a -FROZEN variant (no firmware/ in it)."""
+    return _pack(board, "romfs-" + board + ("-nofw" if frozen else ""),
+                 [(rel, (root / rel).read_bytes()) for rel in sources(root, frozen)])
 
 
 def build_calibration(board):

@@ -10,7 +10,10 @@
    git clone of the commit.  Unpacked once into .tools/mcu/src.
 3. mpy-cross and one firmware image per board variant, built once into .tools/mcu/.  A variant
    is rebuilt when its board definition (hil_bench/mcu/boards/NAME/mpconfigboard.mk) or its
-   make variables change (the stamp holds their hash).
+   make variables change (the stamp holds their hash).  A "-FROZEN" variant has firmware/
+   frozen into the ELF (FROZEN_MANIFEST: bytecode, qstrs and constants in flash, the way a
+   PYBv1.1 build freezes its modules); it is also rebuilt when a firmware/ source changes, and
+   its ROMFS image leaves firmware/ out (image.py) so the guest imports the frozen one.
 """
 import glob
 import hashlib
@@ -37,12 +40,42 @@ CACHE = ROOT / ".tools" / "mcu"
 VARIANTS = {
     "PYBV11": ("PHOENIX_PYBV11", ()),
     "PYBV11-3M": ("PHOENIX_PYBV11", ("MICROPY_HEAP_SIZE=3145728",)),
+    "PYBV11-FROZEN": ("PHOENIX_PYBV11", ()),
+    "PYBV11-FROZEN-3M": ("PHOENIX_PYBV11", ("MICROPY_HEAP_SIZE=3145728",)),
     "H743": ("PHOENIX_H743", ()),
     "H743-3M": ("PHOENIX_H743", ("MICROPY_HEAP_SIZE=3145728",)),
 }
 # QEMU machine and ROMFS load address per board definition (as in its mpconfigboard.mk)
 MACHINES = {"PHOENIX_PYBV11": ("mps2-an386", 0x21000000), "PHOENIX_H743": ("mps2-an500", 0x60C00000)}
 MARCH = {"PHOENIX_PYBV11": "armv7emsp", "PHOENIX_H743": "armv7emdp"}
+
+
+
+
+def is_frozen(variant):
+    """Variants whose ELF carries firmware/ as frozen bytecode (docs/performance.md §9.2)."""
+    return "-FROZEN" in variant
+
+
+def frozen_sources(root=ROOT):
+    """The firmware/ sources a frozen variant freezes (their bytes go into its stamp)."""
+    return sorted(p for p in (root / "firmware").rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def frozen_manifest(out, root=ROOT):
+    """A manifest freezing the firmware package (MicroPython's manifest.py format)."""
+    man = out.parent / (out.name + "-manifest.py")
+    man.write_text("package(%r, base_path=%r)\n" % ("firmware", str(root)))
+    return man
+
+
+def empty_mpy_lib():
+    """The build insists on a micropython-lib checkout (MPY_LIB_DIR with a README.md) even when
+    the manifest require()s nothing from it, as ours does: an empty stand-in."""
+    d = CACHE / "mpy-lib-none"
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "README.md").write_text("empty: the Phoenix manifests use no micropython-lib package\n")
+    return d
 
 
 class Missing(Exception):
@@ -150,17 +183,26 @@ def firmware(variant, src=None):
     bdir = BOARDS_DIR / board
     out = CACHE / ("build-" + variant)
     elf = out / "firmware.elf"
-    key = hashlib.sha256((bdir / "mpconfigboard.mk").read_bytes() + repr(extra).encode()
-                         + str(src).encode()).hexdigest()
+    h = hashlib.sha256((bdir / "mpconfigboard.mk").read_bytes() + repr(extra).encode()
+                       + str(src).encode())
+    if is_frozen(variant):
+        for p in frozen_sources():
+            h.update(str(p.relative_to(ROOT)).encode() + b"\0" + p.read_bytes())
+    key = h.hexdigest()
     stamp = out / ".stamp"
     if elf.exists() and stamp.exists() and stamp.read_text() == key:
         return elf
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.time()
     log("building the qemu port for %s" % variant)
-    # FROZEN_MANIFEST= : the firmware comes in the ROMFS image, not frozen (docs/deploy.md)
+    # FROZEN_MANIFEST= : the firmware comes in the ROMFS image, not frozen (docs/deploy.md);
+    # a -FROZEN variant freezes firmware/ instead
+    frozen = []
+    if is_frozen(variant):
+        frozen = ["FROZEN_MANIFEST=" + str(frozen_manifest(out)), "MPY_LIB_DIR=" + str(empty_mpy_lib())]
     _run(["make", "-C", str(src / "ports" / "qemu"), "-j", _jobs(), "BOARD=" + board,
-          "BOARD_DIR=" + str(bdir), "BUILD=" + str(out), "FROZEN_MANIFEST="] + list(extra))
+          "BOARD_DIR=" + str(bdir), "BUILD=" + str(out)] + (frozen or ["FROZEN_MANIFEST="])
+         + list(extra))
     stamp.write_text(key)
     log("%s built in %.0f s" % (variant, time.time() - t0))
     return elf
@@ -171,7 +213,7 @@ def setup(variants=None):
     ensure_packages()
     src = source_dir()
     mpy_cross(src)
-    for v in (variants or VARIANTS):
+    for v in (variants or [v for v in VARIANTS if not is_frozen(v)]):
         firmware(v, src)
     return src
 

@@ -335,9 +335,10 @@ class StubBoard:
         self.drives[1].tick_ms()
 
 
-def build_hw(board, ticks_us=None):
+def build_hw(board, ticks_us=None, ring_blocks=8):
     """The real drivers on the stub buses, wired into a DriverHw (as firmware/board.py does on
-    machine buses).  The BLE link's handler is the DriverHw itself."""
+    machine buses).  The BLE link's handler is the DriverHw itself.  ring_blocks: the SD log's
+    RAM ring (the driver's default of 8; heap_session.py passes the board's, card.py)."""
     encs = []
     for i in range(4):
         e = ENC.AS5048A(board.enc_spi, board.enc_cs[i])
@@ -349,7 +350,7 @@ def build_hw(board, ticks_us=None):
     # FakeCAN builds its per-length views of the receive buffer on the first recv(); do it now
     # (stub-side, once) rather than inside the first tick.
     board.can._make_views(drives._rxmv)
-    sdlog = SD.SdLog(board.sd)
+    sdlog = SD.SdLog(board.sd, ring_blocks=ring_blocks)
     link = BLE.BleLink(board.uart, None)
     cue = FB.Feedback(board.led, board.buzzer)
     hw = DriverHw(encs, imu, knees, drives, sdlog, link=link, cue=cue, ticks_us=ticks_us)
@@ -372,11 +373,11 @@ class StubSession(ScriptedRun):
     One step() = devices (1 ms) -> pilot -> Loop.tick() -> plant -> Loop.background()."""
 
     def __init__(self, values=None, session=DEFAULT_SESSION, ticks_us=None, max_boot_ticks=3000,
-                 boot=True, start=True):
+                 boot=True, start=True, ring_blocks=8):
         values = values if values is not None else P.defaults()
         seated = values[P.P_SEATED_ANGLE_DEG] * 1000 // P.TABLE[P.P_SEATED_ANGLE_DEG][3]
         self.board = StubBoard(seated)
-        self.hw = build_hw(self.board, ticks_us)
+        self.hw = build_hw(self.board, ticks_us, ring_blocks)
         self.loop = Loop(self.hw, values)
         self.hw.attach(self.loop)
         self.pilot = ScriptedPilot(session)

@@ -1,16 +1,23 @@
 # The whole default session on the drivers stack in a board-sized heap (`make mcu-bench`, the
 # PHOENIX_PYBV11 board: the 97 KiB a PYBv1.1 leaves for the GC heap), bring-up included:
 #
-#   micropython tests/firmware/heap_session.py      -> one line "HEAP {json}"
+#   micropython tests/firmware/heap_session.py [ticks=N] [ring=BLOCKS]   -> one line "HEAP {json}"
+#   python -m hil_bench.mcu run PYBV11 tests.firmware.heap_session ticks=2000   (the fast path)
 #
+# ticks=N stops the session after N ticks (default: the whole scripted session); ring= sets the
+# SD ring (default: the board's, firmware/card.py LOG_RING_BLOCKS: the real buffers).
 # Records, with scalars only (a per-call sample array would not fit in 97 KiB):
-#   heap use after the imports (module objects; the bytecode itself stays in ROMFS), after the
-#   stub board (the stand-ins: not on a real board), after the firmware objects (drivers,
-#   DriverHw, Loop), the live high-water (after a collection every 1024 ticks, in background
-#   time), the lowest free heap seen at any sample and at the end;
-#   bring-up: DriverHw.start() and the boot ticks until the stack is up, in us of the guest
-#   clock (x1000 = instructions under qemu -icount shift=0), worst boot background() call;
-#   the session: worst background() call and where, worst Loop.tick(), ticks, states visited.
+#   the firmware's imports, module by module (module objects; the bytecode stays in ROMFS or
+#   in flash when frozen), the stand-ins' imports and the stub board (not on a real board:
+#   counted apart), the firmware objects (drivers, DriverHw, Loop), the live high-water (after a
+#   collection every 1024 ticks, in background time), the lowest free heap seen at any sample
+#   and at the end; bring-up: DriverHw.start() and the boot ticks until the stack is up, in us
+#   of the guest clock (x1000 = instructions under qemu -icount shift=0), worst boot
+#   background() call; the session: worst background() call and where, worst Loop.tick(),
+#   ticks, states visited.
+# The verdict (issue 13): the firmware's high-water (imports + objects + session growth, the
+# stand-ins left out) against the whole heap: "firmware_free_pct" = what a board would have
+# free at the firmware's high-water, and "firmware_fits_30pct" = at least 30 % of it.
 # A MemoryError anywhere is reported as "fits": false with the phase it happened in.
 import sys
 import gc
@@ -26,6 +33,27 @@ from firmware.compat import ticks_us, ticks_diff, heap_lock, heap_unlock, IS_MIC
 
 MAX_TICKS = 120000
 MIN_TICKS = 20000
+REQUIRED_FREE_PCT = 30
+# the firmware's modules in dependency order (each one's import measured alone; a module's
+# figure includes the packages it is the first to import)
+MODULES = ("firmware.compat", "firmware.fixed", "firmware.kernels", "firmware.card",
+           "firmware.params", "firmware.protocol", "firmware.auth", "firmware.pinmap",
+           "firmware.drivers.as5048a", "firmware.drivers.mpu9250", "firmware.drivers.stepper",
+           "firmware.drivers.can_drive", "firmware.drivers.sdlog", "firmware.drivers.ble",
+           "firmware.drivers.feedback", "firmware.drivers.battery", "firmware.control.fsm",
+           "firmware.control.spline", "firmware.control.gait", "firmware.control.controller",
+           "firmware.control.knee_gate", "firmware.control.supervisor",
+           "firmware.control.loop", "firmware.hw")
+
+
+def options(argv):
+    opt = {"ticks": MAX_TICKS, "ring": -1}
+    for a in argv:
+        k, _, v = a.partition("=")
+        if k not in opt or not v:
+            raise SystemExit("heap_session: unknown argument %r (ticks=N, ring=BLOCKS)" % a)
+        opt[k] = int(v)
+    return opt
 
 
 def used():
@@ -36,7 +64,10 @@ def free():
     return gc.mem_free() if IS_MICROPYTHON else 0
 
 
-def main():
+def main(argv):
+    opt = options(argv)
+    max_ticks = opt["ticks"]
+    min_ticks = MIN_TICKS if max_ticks >= MIN_TICKS else max_ticks
     gc.collect()
     out = {"heap_total_bytes": used() + free(), "heap_free_at_start_bytes": free()}
     phase = "firmware imports"
@@ -45,17 +76,17 @@ def main():
         base = used()
         # what main.py / board.py import: the firmware's own RAM (module dicts, function and
         # class objects, tables); with .mpy in ROMFS the bytecode itself is not in the heap
-        import firmware.hw
-        import firmware.control.loop
-        import firmware.auth
-        import firmware.drivers.as5048a
-        import firmware.drivers.mpu9250
-        import firmware.drivers.stepper
-        import firmware.drivers.can_drive
-        import firmware.drivers.sdlog
-        import firmware.drivers.ble
-        import firmware.drivers.feedback
-        import firmware.drivers.battery
+        by_module = {}
+        for name in MODULES:
+            gc.collect()
+            b0 = used()
+            __import__(name)
+            gc.collect()
+            by_module[name[9:]] = used() - b0
+        out["firmware_imports_by_module_bytes"] = by_module
+        from firmware import card as CARD
+        ring = opt["ring"] if opt["ring"] >= 0 else CARD.LOG_RING_BLOCKS
+        out["sd_ring_blocks"] = ring
         gc.collect()
         out["firmware_imports_bytes"] = used() - base
         phase = "stand-in imports"
@@ -72,7 +103,7 @@ def main():
         gc.collect()
         phase = "session objects"
         a0 = used()
-        s = SH.StubSession(boot=False, start=False)
+        s = SH.StubSession(boot=False, start=False, ring_blocks=ring)
         loop = s.loop
         gc.collect()
         out["session_objects_bytes"] = used() - a0
@@ -116,7 +147,7 @@ def main():
         worst_tick = 0
         worst_bg = 0
         worst_bg_at = 0
-        while n < MAX_TICKS and not (pilot.done and n >= MIN_TICKS):
+        while n < max_ticks and not (pilot.done and n >= min_ticks):
             s.pre_tick()
             heap_lock()
             locked = 1
@@ -160,6 +191,12 @@ def main():
         out["firmware_high_water_bytes"] = (out["firmware_imports_bytes"]
                                             + out["firmware_objects_bytes"]
                                             + live_peak - out["after_bring_up_start_bytes"])
+        total = out["heap_total_bytes"]
+        left = out["heap_free_at_start_bytes"] - out["firmware_high_water_bytes"]
+        out["firmware_free_at_high_water_bytes"] = left
+        out["firmware_free_pct"] = (100 * left) // total if total else 0
+        out["firmware_fits_30pct"] = total > 0 and 100 * left >= REQUIRED_FREE_PCT * total
+        out["stand_ins_bytes"] = out["stand_in_imports_bytes"] + out["stub_board_bytes"]
         out["fits"] = True
     except MemoryError:
         if locked:
@@ -175,4 +212,4 @@ def main():
     print("HEAP " + json.dumps(out))
 
 
-main()
+main(sys.argv[1:])
