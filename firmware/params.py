@@ -135,7 +135,11 @@ DERIVED_IF_ZERO = (P_THIGH_LENGTH_M, P_SHANK_LENGTH_M, P_FOOT_LENGTH_M, P_STEP_L
 
 # --- the table --------------------------------------------------------------------------------
 # (pid, name, unit, scale, lo, hi, default, meaning); lo/hi/default are stored ints.
-_ROWS = [
+# One literal tuple of constants (no row is computed at import): the compiler folds it into a
+# single constant object, which frozen bytecode keeps in flash, so the table costs the board no
+# heap (docs/performance.md §9.2).  tests/firmware/test_params.py checks the gain rows against
+# the rule they follow (pid = P_KP_BASE + 2*s + r, names, the two maxima).
+TABLE = (
     # seed Table 4.2 (ranges exactly as printed)
     (P_MAX_HIP_EXTENSION_DEG, "max_hip_extension_deg", "deg", 1000, 0, 10000, 0,
      "Stance hip extension beyond the kinematic heel-strike angle (Table 4.1 point 1 = Sec. 4.6 "
@@ -188,62 +192,146 @@ _ROWS = [
      "Extra peak hip flexion of the first step's exaggerated swing (Sec. 4.5, toe clearance)"),
     (P_TRANSITION_TIME_S, "transition_time_s", "s", 1000, 1000, 5000, 2000,
      "Duration of the cubic transitions: seated/bent, standing up, sitting down, feet together"),
-]
-
-# Default gains per state (both roles), (Kp mN*m/deg, Kd mN*m*s/deg), tuned on the bench's dynamic
-# plant (docs/bench.md "Gains", seed Ch. 6: "These controller gains were tuned experimentally by
-# looking at tracking error").  The seated states carry the torso against gravity (~140 N*m at 30
-# deg of lean, shared with the pilot's crutches), so bent forward needs a stiff hold although it is
-# a static state; standing and static split stance stay loose ("not tuned to forcefully hold the
-# pilot", Sec. 4.4); the walking states track (Ch. 6: "Tight tracking of the locomotion state
-# trajectories").
-_GAIN_DEFAULTS = (
-    (2000, 0),       # seated: the chair carries the pelvis; the hips hold the trunk loosely
-    (20000, 1000),   # seated_to_bent
-    (20000, 0),      # bent_forward (static, P)
-    (20000, 1000),   # bent_to_seated
-    (8000, 800),     # standing_up: stiff enough to rise, compliant enough to let the knees lead
-    (2000, 0),       # standing: loose P (docs/plant.md: quiet standing with 2 N*m/deg)
-    (8000, 800),     # sitting_down
-    (12000, 600),    # first_step
-    (4000, 0),       # static_split_stance
-    (12000, 600),    # single_stance
-    (12000, 600),    # double_stance
-    (8000, 500),     # feet_together
+    # Controller gains: Kp for the 12 gain states x (swing, stance) in fsm.py order, then Kd for
+    # the 8 active states.  Defaults (both roles, Kp mN*m/deg, Kd mN*m*s/deg) tuned on the
+    # bench's dynamic plant (docs/bench.md "Gains", seed Ch. 6: "These controller gains were
+    # tuned experimentally by looking at tracking error").  The seated states carry the torso
+    # against gravity (~140 N*m at 30 deg of lean, shared with the pilot's crutches), so bent
+    # forward needs a stiff hold although it is a static state; standing and static split stance
+    # stay loose ("not tuned to forcefully hold the pilot", Sec. 4.4); the walking states track
+    # (Ch. 6: "Tight tracking of the locomotion state trajectories").  Per state (Kp, Kd): seated
+    # (2000, 0): the chair carries the pelvis, the hips hold the trunk loosely; seated_to_bent
+    # and bent_to_seated (20000, 1000); bent_forward (20000, P); standing_up and sitting_down
+    # (8000, 800): stiff enough to rise, compliant enough to let the knees lead; standing
+    # (2000, P): docs/plant.md, quiet standing with 2 N*m/deg; first_step, single_stance and
+    # double_stance (12000, 600); static_split_stance (4000, P); feet_together (8000, 500).
+    (P_KP_SEATED_SWING_NM_PER_DEG, "kp_seated_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 2000,
+     "P gain of the swing-role hip in seated (static state: P hold, Sec. 4.4)"),
+    (P_KP_SEATED_STANCE_NM_PER_DEG, "kp_seated_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 2000,
+     "P gain of the stance-role hip in seated (static state: P hold, Sec. 4.4)"),
+    (P_KP_SEATED_TO_BENT_SWING_NM_PER_DEG, "kp_seated_to_bent_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 20000,
+     "P gain of the swing-role hip in seated_to_bent (active state: tracking PD)"),
+    (P_KP_SEATED_TO_BENT_STANCE_NM_PER_DEG, "kp_seated_to_bent_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 20000,
+     "P gain of the stance-role hip in seated_to_bent (active state: tracking PD)"),
+    (P_KP_BENT_FORWARD_SWING_NM_PER_DEG, "kp_bent_forward_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 20000,
+     "P gain of the swing-role hip in bent_forward (static state: P hold, Sec. 4.4)"),
+    (P_KP_BENT_FORWARD_STANCE_NM_PER_DEG, "kp_bent_forward_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 20000,
+     "P gain of the stance-role hip in bent_forward (static state: P hold, Sec. 4.4)"),
+    (P_KP_BENT_TO_SEATED_SWING_NM_PER_DEG, "kp_bent_to_seated_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 20000,
+     "P gain of the swing-role hip in bent_to_seated (active state: tracking PD)"),
+    (P_KP_BENT_TO_SEATED_STANCE_NM_PER_DEG, "kp_bent_to_seated_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 20000,
+     "P gain of the stance-role hip in bent_to_seated (active state: tracking PD)"),
+    (P_KP_STANDING_UP_SWING_NM_PER_DEG, "kp_standing_up_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 8000,
+     "P gain of the swing-role hip in standing_up (active state: tracking PD)"),
+    (P_KP_STANDING_UP_STANCE_NM_PER_DEG, "kp_standing_up_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 8000,
+     "P gain of the stance-role hip in standing_up (active state: tracking PD)"),
+    (P_KP_STANDING_SWING_NM_PER_DEG, "kp_standing_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 2000,
+     "P gain of the swing-role hip in standing (static state: P hold, Sec. 4.4)"),
+    (P_KP_STANDING_STANCE_NM_PER_DEG, "kp_standing_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 2000,
+     "P gain of the stance-role hip in standing (static state: P hold, Sec. 4.4)"),
+    (P_KP_SITTING_DOWN_SWING_NM_PER_DEG, "kp_sitting_down_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 8000,
+     "P gain of the swing-role hip in sitting_down (active state: tracking PD)"),
+    (P_KP_SITTING_DOWN_STANCE_NM_PER_DEG, "kp_sitting_down_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 8000,
+     "P gain of the stance-role hip in sitting_down (active state: tracking PD)"),
+    (P_KP_FIRST_STEP_SWING_NM_PER_DEG, "kp_first_step_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 12000,
+     "P gain of the swing-role hip in first_step (active state: tracking PD)"),
+    (P_KP_FIRST_STEP_STANCE_NM_PER_DEG, "kp_first_step_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 12000,
+     "P gain of the stance-role hip in first_step (active state: tracking PD)"),
+    (P_KP_STATIC_SPLIT_STANCE_SWING_NM_PER_DEG, "kp_static_split_stance_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 4000,
+     "P gain of the swing-role hip in static_split_stance (static state: P hold, Sec. 4.4)"),
+    (P_KP_STATIC_SPLIT_STANCE_STANCE_NM_PER_DEG, "kp_static_split_stance_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 4000,
+     "P gain of the stance-role hip in static_split_stance (static state: P hold, Sec. 4.4)"),
+    (P_KP_SINGLE_STANCE_SWING_NM_PER_DEG, "kp_single_stance_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 12000,
+     "P gain of the swing-role hip in single_stance (active state: tracking PD)"),
+    (P_KP_SINGLE_STANCE_STANCE_NM_PER_DEG, "kp_single_stance_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 12000,
+     "P gain of the stance-role hip in single_stance (active state: tracking PD)"),
+    (P_KP_DOUBLE_STANCE_SWING_NM_PER_DEG, "kp_double_stance_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 12000,
+     "P gain of the swing-role hip in double_stance (active state: tracking PD)"),
+    (P_KP_DOUBLE_STANCE_STANCE_NM_PER_DEG, "kp_double_stance_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 12000,
+     "P gain of the stance-role hip in double_stance (active state: tracking PD)"),
+    (P_KP_FEET_TOGETHER_SWING_NM_PER_DEG, "kp_feet_together_swing_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 8000,
+     "P gain of the swing-role hip in feet_together (active state: tracking PD)"),
+    (P_KP_FEET_TOGETHER_STANCE_NM_PER_DEG, "kp_feet_together_stance_nm_per_deg",
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 8000,
+     "P gain of the stance-role hip in feet_together (active state: tracking PD)"),
+    (P_KD_SEATED_TO_BENT_SWING_NMS_PER_DEG, "kd_seated_to_bent_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 1000,
+     "D gain of the swing-role hip in seated_to_bent (active state, tracking PD)"),
+    (P_KD_SEATED_TO_BENT_STANCE_NMS_PER_DEG, "kd_seated_to_bent_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 1000,
+     "D gain of the stance-role hip in seated_to_bent (active state, tracking PD)"),
+    (P_KD_BENT_TO_SEATED_SWING_NMS_PER_DEG, "kd_bent_to_seated_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 1000,
+     "D gain of the swing-role hip in bent_to_seated (active state, tracking PD)"),
+    (P_KD_BENT_TO_SEATED_STANCE_NMS_PER_DEG, "kd_bent_to_seated_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 1000,
+     "D gain of the stance-role hip in bent_to_seated (active state, tracking PD)"),
+    (P_KD_STANDING_UP_SWING_NMS_PER_DEG, "kd_standing_up_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 800,
+     "D gain of the swing-role hip in standing_up (active state, tracking PD)"),
+    (P_KD_STANDING_UP_STANCE_NMS_PER_DEG, "kd_standing_up_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 800,
+     "D gain of the stance-role hip in standing_up (active state, tracking PD)"),
+    (P_KD_SITTING_DOWN_SWING_NMS_PER_DEG, "kd_sitting_down_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 800,
+     "D gain of the swing-role hip in sitting_down (active state, tracking PD)"),
+    (P_KD_SITTING_DOWN_STANCE_NMS_PER_DEG, "kd_sitting_down_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 800,
+     "D gain of the stance-role hip in sitting_down (active state, tracking PD)"),
+    (P_KD_FIRST_STEP_SWING_NMS_PER_DEG, "kd_first_step_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 600,
+     "D gain of the swing-role hip in first_step (active state, tracking PD)"),
+    (P_KD_FIRST_STEP_STANCE_NMS_PER_DEG, "kd_first_step_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 600,
+     "D gain of the stance-role hip in first_step (active state, tracking PD)"),
+    (P_KD_SINGLE_STANCE_SWING_NMS_PER_DEG, "kd_single_stance_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 600,
+     "D gain of the swing-role hip in single_stance (active state, tracking PD)"),
+    (P_KD_SINGLE_STANCE_STANCE_NMS_PER_DEG, "kd_single_stance_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 600,
+     "D gain of the stance-role hip in single_stance (active state, tracking PD)"),
+    (P_KD_DOUBLE_STANCE_SWING_NMS_PER_DEG, "kd_double_stance_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 600,
+     "D gain of the swing-role hip in double_stance (active state, tracking PD)"),
+    (P_KD_DOUBLE_STANCE_STANCE_NMS_PER_DEG, "kd_double_stance_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 600,
+     "D gain of the stance-role hip in double_stance (active state, tracking PD)"),
+    (P_KD_FEET_TOGETHER_SWING_NMS_PER_DEG, "kd_feet_together_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 500,
+     "D gain of the swing-role hip in feet_together (active state, tracking PD)"),
+    (P_KD_FEET_TOGETHER_STANCE_NMS_PER_DEG, "kd_feet_together_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 500,
+     "D gain of the stance-role hip in feet_together (active state, tracking PD)"),
 )
-
-for _s in range(12):
-    for _r in range(2):
-        _active = _s in ACTIVE_STATES
-        _ROWS.append((P_KP_BASE + 2 * _s + _r,
-                      "kp_%s_%s_nm_per_deg" % (GAIN_STATES[_s], ROLES[_r]), "N*m/deg", 1000,
-                      0, KP_MAX_STORED, _GAIN_DEFAULTS[_s][0],
-                      "P gain of the %s-role hip in %s (%s state: %s)"
-                      % (ROLES[_r], GAIN_STATES[_s], "active" if _active else "static",
-                         "tracking PD" if _active else "P hold, Sec. 4.4")))
-
-_kd = [-1] * 24
-_pid = P_KD_BASE
-for _s in ACTIVE_STATES:
-    for _r in range(2):
-        _ROWS.append((_pid, "kd_%s_%s_nms_per_deg" % (GAIN_STATES[_s], ROLES[_r]), "N*m*s/deg",
-                      1000, 0, KD_MAX_STORED, _GAIN_DEFAULTS[_s][1],
-                      "D gain of the %s-role hip in %s (active state, tracking PD)"
-                      % (ROLES[_r], GAIN_STATES[_s])))
-        _kd[2 * _s + _r] = _pid
-        _pid += 1
-
-TABLE = tuple(_ROWS)
-del _GAIN_DEFAULTS
-# pid of Kp / Kd for FSM state s and role r, indexed [2*s + r] (tick-safe tuple lookups).
-KP_PID = tuple(P_KP_BASE + i for i in range(24))
-KD_PID = tuple(_kd)
-del _ROWS, _kd, _pid, _s, _r, _active
-
-_NAMES = {}
-for _row in TABLE:
-    _NAMES[_row[1]] = _row[0]
-del _row
+# pid of Kp / Kd for FSM state s and role r, indexed [2*s + r] (tick-safe tuple lookups; -1:
+# no Kd, a static state).
+KP_PID = (23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44,
+          45, 46)
+KD_PID = (-1, -1, 47, 48, -1, -1, 49, 50, 51, 52, -1, -1, 53, 54, 55, 56, -1, -1, 57, 58, 59, 60,
+          61, 62)
 
 # --- conversions --------------------------------------------------------------------------------
 
@@ -254,11 +342,12 @@ def defaults():
 
 
 def by_name(name):
-    """pid of the parameter called `name`, or -1 (never raises)."""
-    try:
-        return _NAMES.get(name, -1)
-    except TypeError:  # unhashable name
-        return -1
+    """pid of the parameter called `name`, or -1 (never raises).  A scan of the table instead of
+    a dict made at import: background only, 63 string compares."""
+    for row in TABLE:
+        if row[1] == name:
+            return row[0]
+    return -1
 
 
 def to_value(pid, stored):
@@ -282,11 +371,16 @@ def segment_length_mm(values, pid):
     v = values[pid]
     if v != 0:
         return v
-    return (values[P_PILOT_HEIGHT_M] * _PER_MILLE[pid] + 500) // 1000
+    return (values[P_PILOT_HEIGHT_M] * _per_mille(pid) + 500) // 1000
 
 
-_PER_MILLE = {P_THIGH_LENGTH_M: THIGH_PER_MILLE, P_SHANK_LENGTH_M: SHANK_PER_MILLE,
-              P_FOOT_LENGTH_M: FOOT_PER_MILLE}
+def _per_mille(pid):
+    # Appendix A proportion of a derived segment (a function, not a dict made at import)
+    if pid == P_THIGH_LENGTH_M:
+        return THIGH_PER_MILLE
+    if pid == P_SHANK_LENGTH_M:
+        return SHANK_PER_MILLE
+    return FOOT_PER_MILLE
 
 # --- validation ---------------------------------------------------------------------------------
 
@@ -371,7 +465,7 @@ def _cross_checks(v, bad, errs):
     #    measured range of the same row; otherwise the therapist must enter the measured length.
     for pid in (P_THIGH_LENGTH_M, P_SHANK_LENGTH_M, P_FOOT_LENGTH_M):
         if v[pid] == 0 and _all_ok(ok, (pid, P_PILOT_HEIGHT_M)):
-            d = v[P_PILOT_HEIGHT_M] * _PER_MILLE[pid]  # mm x 1000, exact
+            d = v[P_PILOT_HEIGHT_M] * _per_mille(pid)  # mm x 1000, exact
             row = TABLE[pid]
             if d < row[4] * 1000 or d > row[5] * 1000:
                 _violate(bad, errs, (pid, P_PILOT_HEIGHT_M))

@@ -157,9 +157,17 @@ def test_gain_rows():
             else:
                 assert kdid >= 0
     for r in kp:
-        assert r[3] == 1000 and r[4] >= 0 and r[5] <= P.KP_MAX_STORED
+        assert r[3] == 1000 and r[4] >= 0 and r[5] <= P.KP_MAX_STORED and r[2] == "N*m/deg"
     for r in kd:
-        assert r[3] == 1000 and r[4] >= 0 and r[5] <= P.KD_MAX_STORED
+        assert r[3] == 1000 and r[4] >= 0 and r[5] <= P.KD_MAX_STORED and r[2] == "N*m*s/deg"
+    # the rows are written out (a literal table, no rows made at import): the Kd rows follow the
+    # active states in order from P_KD_BASE, and both roles of a state share their defaults
+    kd_ids = [P.KD_PID[i] for i in range(24) if P.KD_PID[i] >= 0]
+    assert kd_ids == list(range(P.P_KD_BASE, P.P_KD_BASE + 16))
+    for s in range(12):
+        assert P.TABLE[P.KP_PID[2 * s]][6] == P.TABLE[P.KP_PID[2 * s + 1]][6]
+        if P.KD_PID[2 * s] >= 0:
+            assert P.TABLE[P.KD_PID[2 * s]][6] == P.TABLE[P.KD_PID[2 * s + 1]][6]
     # 20 N*m/deg and 2 N*m*s/deg: far inside the controller's GAIN_MAX overflow bound
     # (docs/fixed-point.md), which the table must never exceed
     assert P.KP_MAX_STORED == 20000 and P.KD_MAX_STORED == 2000
