@@ -18,6 +18,8 @@
 # the knee chip selects on Y3/Y4, CAN1's pins, and the wired UART on X9/X10, the battery I2C's.)
 # The hardware team owns the final map.  On the emulated board (hil_bench/mcu) main.py ->
 # build() -> bring-up runs with look-alike buses (hil_bench/stand_ins/lookalike.py).
+import sys
+
 import machine
 
 try:
@@ -46,10 +48,27 @@ DRIVE_NODES = (1, 2)
 PARAM_FIRST_BLOCK = CARD.PARAM_FIRST_BLOCK
 LOG_FIRST_BLOCK = CARD.LOG_FIRST_BLOCK
 SD_RING_BLOCKS = CARD.LOG_RING_BLOCKS
+# Where the ring lives (docs/performance.md §9.2): on a pyboard, in the STM32F405's 64 KiB CCM
+# RAM (RM0090 §2.3.1: CPU-only, outside the 128 KiB SRAM that holds the GC heap), so its 48 KiB
+# do not come out of the ~97 KiB heap.  The stock PYBV11 build uses CCM as the cache of the
+# internal-flash filesystem; the Phoenix build disables that storage
+# (MICROPY_HW_ENABLE_INTERNAL_FLASH_STORAGE=0, docs/deploy.md), the firmware being frozen into
+# the image.  The SD DMA cannot read CCM: sdlog copies each block to a heap buffer first.
+CCM_START = 0x10000000
+CCM_BYTES = 0x10000
 # The crutch's own BLE-UART module, if the board fits two (docs/protocol.md s.1): its UART id, or
 # None for one module shared by crutch and tablet.  With two, pilot frames are accepted only from
 # the crutch's module and PILOT_ACKs reach only the crutch (docs/security.md, residual risk R5).
 PILOT_UART = None        # when set: add its TX/RX to firmware/pinmap.py PIN_MAP (checked there)
+
+
+def log_ring():
+    """The SD log's RAM ring outside the GC heap (CCM) on a pyboard, else None (a heap ring)."""
+    if sys.platform != "pyboard" or SD_RING_BLOCKS * CARD.BLOCK_SIZE > CCM_BYTES:
+        return None
+    import uctypes
+
+    return uctypes.bytearray_at(CCM_START, SD_RING_BLOCKS * CARD.BLOCK_SIZE)
 
 
 def _cs(name):
@@ -68,7 +87,7 @@ def build():
     drives = CanMaster(can, DRIVE_NODES)
     sd = pyb.SDCard()
     store = P.ParamStore(sd, PARAM_FIRST_BLOCK)
-    log = SdLog(sd, first_block=LOG_FIRST_BLOCK, ring_blocks=SD_RING_BLOCKS)
+    log = SdLog(sd, first_block=LOG_FIRST_BLOCK, ring_blocks=SD_RING_BLOCKS, ring=log_ring())
     led = machine.Pin(LED, machine.Pin.OUT, value=0)
     buzzer = machine.PWM(machine.Pin(BUZZER))
     battery = SmartBattery(machine.I2C(1, freq=100000))   # SBS smart battery (seed Sec. 2.5)

@@ -199,8 +199,13 @@ def block_valid(buf, base=0):
 
 
 class SdLog:
+    """ring: where the RAM ring lives - None: a bytearray on the GC heap; else a writable buffer
+    of ring_blocks * BLOCK_SIZE bytes the board provides outside the heap (firmware/board.py: the
+    STM32F405's CCM RAM).  Such memory may be out of the SD DMA's reach (the F405's CCM is), so
+    background() then copies each block into a 512-byte heap buffer before writeblocks()."""
+
     def __init__(self, bdev, first_block=0, n_blocks=None, ring_blocks=8, max_writes=4,
-                 resume=True):
+                 resume=True, ring=None):
         self.bdev = bdev
         self.first_block = first_block
         if n_blocks is None:
@@ -209,8 +214,18 @@ class SdLog:
         self.end_block = first_block + n_blocks
         self.ring_blocks = ring_blocks
         self.max_writes = max_writes           # blocks written per background() call
-        self.ring = bytearray(ring_blocks * BLOCK_SIZE)
+        if ring is None:
+            self.ring = bytearray(ring_blocks * BLOCK_SIZE)
+            self._bounce = None
+        else:
+            if len(ring) < ring_blocks * BLOCK_SIZE:
+                raise ValueError("sdlog: ring buffer smaller than ring_blocks blocks")
+            self.ring = ring
+            self._bounce = bytearray(BLOCK_SIZE)
         self._mv = memoryview(self.ring)
+        if ring is not None:                 # boot: memory of unknown content
+            for b in range(ring_blocks):
+                self._mv[b * BLOCK_SIZE:(b + 1) * BLOCK_SIZE] = self._bounce
         self._state = bytearray(ring_blocks)   # _ST_FREE / _ST_FULL
         self._sealed = bytearray(ring_blocks)  # background: header+CRC already computed
         # tick side
@@ -340,6 +355,9 @@ class SdLog:
                     self._seal(b)
                 base = b * BLOCK_SIZE
                 data = self._mv[base:base + BLOCK_SIZE]
+                if self._bounce is not None:
+                    self._bounce[:] = data      # out of a memory the DMA may not reach
+                    data = self._bounce
             try:
                 self.bdev.writeblocks(self.next_block, data)
             except OSError:

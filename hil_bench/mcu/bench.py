@@ -10,8 +10,10 @@ one run of each is the figure; host load changes only how long it takes):
            share: the stub stack's cost removed with perf_tick's cost model) and on the loopback
            core, under heap_lock()
   profile  perf_tick.py profile on PYBV11-3M: instructions per stage and per driver
-  heap     tests/firmware/heap_session.py on PYBV11 (the 97 KiB a PYBv1.1 leaves for the heap)
-           and on PYBV11-3M (the split firmware / stand-ins, bring-up, worst background())
+  heap     tests/firmware/heap_session.py on the 97 KiB a PYBv1.1 leaves for the heap, with the
+           SD ring outside the heap as board.py places it (CCM; PSRAM on the emulated board):
+           PYBV11-FROZEN (firmware/ frozen into the image: the deployment) and PYBV11 (the
+           firmware as .mpy in ROMFS), and on PYBV11-3M (bring-up, worst background())
   calib    upstream perf_bench with the N, M of published board runs (hil_bench/mcu/calib.py)
 Estimates: board us = instructions x cycles per instruction (calibration median) / MHz.
 """
@@ -49,11 +51,17 @@ TARGETS = (
      "as well as the F722's caches + ART did at 120 MHz; no published H743 perf_bench found"),
 )
 
+# The emulated PYBv1.1's stand-in for the F405's CCM RAM, where board.py puts the SD log's ring:
+# AN386 PSRAM past the 4 MiB ROMFS partition (hil_bench/mcu/boards/PHOENIX_PYBV11).
+RING_AT = "ring_at=0x21400000"
+REQUIRED_FREE_PCT = 30
+
 JOBS = (  # name, variant, module, argv, timeout s
     ("ticks_m4", "PYBV11-3M", "tests.firmware.perf_tick", ("ticks", "1"), 3600),
     ("profile_m4", "PYBV11-3M", "tests.firmware.perf_tick", ("profile",), 3600),
-    ("heap_board", "PYBV11", "tests.firmware.heap_session", (), 3600),
-    ("heap_m4", "PYBV11-3M", "tests.firmware.heap_session", (), 3600),
+    ("heap_board", "PYBV11-FROZEN", "tests.firmware.heap_session", (RING_AT,), 3600),
+    ("heap_board_romfs", "PYBV11", "tests.firmware.heap_session", (RING_AT,), 3600),
+    ("heap_m4", "PYBV11-3M", "tests.firmware.heap_session", (RING_AT,), 3600),
     ("ticks_m7", "H743-3M", "tests.firmware.perf_tick", ("ticks", "1"), 3600),
 )
 
@@ -73,7 +81,8 @@ FIXED = {}
 def fix_inputs(variants):
     for v in variants:
         board = T.VARIANTS[v][0]
-        FIXED[v] = (T.firmware(v), I.build(board), I.build_calibration(board))
+        FIXED[v] = (T.firmware(v), I.build(board, frozen=T.is_frozen(v)),
+                    I.build_calibration(board))
 
 
 def run_job(job):
@@ -190,17 +199,23 @@ def build_report(results, elapsed):
             "viper_kernels": t["viper_kernels"],
             "stub_costs_instructions": {k: v for k, v in t["stub_costs_ns"].items()},
         }
-    heap = {"board_heap": r.get("heap_board"), "split_3mib_heap": r.get("heap_m4")}
+    heap = {"board_heap": r.get("heap_board"), "board_heap_romfs": r.get("heap_board_romfs"),
+            "split_3mib_heap": r.get("heap_m4")}
     hm = r.get("heap_m4") or {}
     hb = r.get("heap_board") or {}
-    if hm.get("fits") and hb:
-        free0 = hb.get("heap_free_at_start_bytes", 0)
+    if hb.get("fits"):
+        # the deployment (frozen firmware, ring in CCM) on the board-sized heap, the stand-ins
+        # counted apart: what the firmware leaves free at its high-water
         heap["pybv11_verdict"] = {
-            "heap_free_at_boot_bytes": free0,
-            "firmware_high_water_bytes": hm["firmware_high_water_bytes"],
-            "firmware_fits": hm["firmware_high_water_bytes"] <= free0,
-            "free_after_firmware_bytes": free0 - hm["firmware_high_water_bytes"],
-            "session_with_stand_ins_fits": bool(hb.get("fits")),
+            "heap_bytes": hb["heap_total_bytes"],
+            "heap_free_at_boot_bytes": hb["heap_free_at_start_bytes"],
+            "firmware_high_water_bytes": hb["firmware_high_water_bytes"],
+            "free_at_firmware_high_water_bytes": hb["firmware_free_at_high_water_bytes"],
+            "free_pct": hb["firmware_free_pct"],
+            "required_free_pct": REQUIRED_FREE_PCT,
+            "passes": bool(hb["firmware_fits_30pct"]),
+            "session_with_stand_ins_fits": True,
+            "stand_ins_bytes": hb["stand_ins_bytes"],
         }
     bring = {}
     if hm.get("fits"):
@@ -257,13 +272,17 @@ def table(rep):
         L.append("worst background() call in the session: %d instructions (session tick %d)"
                  % (b["worst_background_instructions"], b["worst_background_at_session_tick"]))
     h = rep["heap"]
-    hb = h.get("board_heap") or {}
     hm = h.get("split_3mib_heap") or {}
-    if hb:
-        L.append("heap on the PYBV11 board (%d B, %d B free at boot): firmware imports %s B; "
-                 "session with stand-ins: %s" % (
-                     hb.get("heap_total_bytes", 0), hb.get("heap_free_at_start_bytes", 0),
-                     hb.get("firmware_imports_bytes"),
+    for key, label in (("board_heap", "frozen firmware"), ("board_heap_romfs", "ROMFS .mpy")):
+        hb = h.get(key) or {}
+        if not hb:
+            continue
+        L.append("heap on the PYBV11 board, %s (%d B, %d B free at boot): firmware imports %s B, "
+                 "objects %s B, high-water %s B, free at it %s %%; stand-ins %s B; session: %s" % (
+                     label, hb.get("heap_total_bytes", 0), hb.get("heap_free_at_start_bytes", 0),
+                     hb.get("firmware_imports_bytes"), hb.get("firmware_objects_bytes"),
+                     hb.get("firmware_high_water_bytes"), hb.get("firmware_free_pct"),
+                     hb.get("stand_ins_bytes"),
                      "fits" if hb.get("fits") else "MemoryError in " + str(hb.get("memory_error_in"))))
     if hm.get("fits"):
         L.append("heap split (3 MiB guest): firmware imports %d B, firmware objects %d B, "
@@ -273,9 +292,11 @@ def table(rep):
                      hm["heap_live_peak_bytes"]))
     v = h.get("pybv11_verdict")
     if v:
-        L.append("PYBv1.1 heap verdict: firmware high-water %d B vs %d B free at boot: %s (%d B left)"
-                 % (v["firmware_high_water_bytes"], v["heap_free_at_boot_bytes"],
-                    "fits" if v["firmware_fits"] else "does NOT fit", v["free_after_firmware_bytes"]))
+        L.append("PYBv1.1 heap verdict: firmware high-water %d B of a %d B heap: %d B = %d %% "
+                 "free (required >= %d %%): %s" % (
+                     v["firmware_high_water_bytes"], v["heap_bytes"],
+                     v["free_at_firmware_high_water_bytes"], v["free_pct"],
+                     v["required_free_pct"], "PASS" if v["passes"] else "FAIL"))
     for v, c in rep.get("clock_check", {}).items():
         if c:
             L.append("clock check on %s: %d passes of a 2-instruction asm_thumb loop read as %d us "

@@ -30,11 +30,11 @@ CONTENTS = (
 
 
 def sources(root=T.ROOT, frozen=False):
-    """The files of the image; frozen=True: without firmware/ (a -FROZEN variant has it in its
-    ELF, and /rom comes before the frozen modules on sys.path)."""
+    """The files of the image; frozen=True: without what a -FROZEN variant has in its ELF
+    (toolchain.FROZEN_PACKAGES; /rom comes before the frozen modules on sys.path)."""
     out = []
     for rel, recurse, only in CONTENTS:
-        if frozen and rel == "firmware":
+        if frozen and (rel in T.FROZEN_PACKAGES or rel == "hil_bench"):
             continue
         d = root / rel
         files = d.rglob("*.py") if recurse else d.glob("*.py")

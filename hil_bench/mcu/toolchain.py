@@ -41,10 +41,14 @@ VARIANTS = {
     "PYBV11": ("PHOENIX_PYBV11", ()),
     "PYBV11-3M": ("PHOENIX_PYBV11", ("MICROPY_HEAP_SIZE=3145728",)),
     "PYBV11-FROZEN": ("PHOENIX_PYBV11", ()),
+    # the board's heap plus STAND_IN_ALLOWANCE for the stand-ins (stub chips, scripted pilot),
+    # which do not fit beside the firmware in 97 KiB; heap_session.py allowance= takes it off
+    "PYBV11-FROZEN-SI": ("PHOENIX_PYBV11", ("MICROPY_HEAP_SIZE=%d" % (99328 + 32768),)),
     "PYBV11-FROZEN-3M": ("PHOENIX_PYBV11", ("MICROPY_HEAP_SIZE=3145728",)),
     "H743": ("PHOENIX_H743", ()),
     "H743-3M": ("PHOENIX_H743", ("MICROPY_HEAP_SIZE=3145728",)),
 }
+STAND_IN_ALLOWANCE = 32768
 # QEMU machine and ROMFS load address per board definition (as in its mpconfigboard.mk)
 MACHINES = {"PHOENIX_PYBV11": ("mps2-an386", 0x21000000), "PHOENIX_H743": ("mps2-an500", 0x60C00000)}
 MARCH = {"PHOENIX_PYBV11": "armv7emsp", "PHOENIX_H743": "armv7emdp"}
@@ -57,15 +61,26 @@ def is_frozen(variant):
     return "-FROZEN" in variant
 
 
+# What a frozen variant freezes: the firmware, and the bench's stand-ins (stub chips, scripted
+# pilot), so that the stand-ins' code is not in the heap either: on the board-sized heap they
+# must fit beside the firmware, whose share is what is measured (heap_session.py).
+FROZEN_PACKAGES = ("firmware", "hil_bench/stand_ins")
+
+
 def frozen_sources(root=ROOT):
-    """The firmware/ sources a frozen variant freezes (their bytes go into its stamp)."""
-    return sorted(p for p in (root / "firmware").rglob("*.py") if "__pycache__" not in p.parts)
+    """The sources a frozen variant freezes (their bytes go into its stamp)."""
+    out = [root / "hil_bench" / "__init__.py"]
+    for pkg in FROZEN_PACKAGES:
+        out += [p for p in (root / pkg).rglob("*.py") if "__pycache__" not in p.parts]
+    return sorted(out)
 
 
 def frozen_manifest(out, root=ROOT):
-    """A manifest freezing the firmware package (MicroPython's manifest.py format)."""
+    """A manifest freezing FROZEN_PACKAGES (MicroPython's manifest.py format)."""
     man = out.parent / (out.name + "-manifest.py")
-    man.write_text("package(%r, base_path=%r)\n" % ("firmware", str(root)))
+    lines = ["module(%r, base_path=%r)" % ("hil_bench/__init__.py", str(root))]
+    lines += ["package(%r, base_path=%r)" % (pkg, str(root)) for pkg in FROZEN_PACKAGES]
+    man.write_text("\n".join(lines) + "\n")
     return man
 
 

@@ -36,6 +36,7 @@ from firmware.drivers import can_drive as CAN
 from firmware.drivers import sdlog as SD
 from firmware.drivers import ble as BLE
 from firmware.drivers import feedback as FB
+from firmware.fixed import crc16_ccitt
 from firmware.hw import DriverHw
 from hil_bench.stand_ins.scripted_pilot import ScriptedPilot, ScriptedRun, DEFAULT_SESSION
 from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
@@ -180,38 +181,90 @@ class FakePWM:
 
 
 _WIRE_MAX = 24            # longest encoded BUTTON / HEARTBEAT frame (9 bytes framed, stuffed x2 worst)
-_K_HEARTBEAT = 4          # table kinds 0..3: BUTTON for EV 1..4; 4..7: HEARTBEAT with held 0..3
+_RAW_MAX = 12             # VF TYPE SEQ LEN, a body of up to BUTTON_LEN, CRC-16
+_K_HEARTBEAT = 4          # kinds 0..3: BUTTON for EV 1..4; 4..7: HEARTBEAT with held 0..3
 
 
 class Crutch:
-    """The crutch's BLE module: every frame it can send (BUTTON for each pilot event, HEARTBEAT
-    for each held level, each for every sequence number 0..255) is encoded once here with
-    firmware/protocol.py; send_*() copy one into the UART.  A button's `held` byte assumes the
-    other button is not held (true for the scripted sessions)."""
+    """The crutch's BLE module: BUTTON frames for each pilot event and HEARTBEAT frames for each
+    held level, encoded per send into preallocated buffers (header, body, CRC-16, COBS, the
+    0x24/0x25/0x7D stuffing and the delimiter of firmware/protocol.py, without its allocating
+    helpers: tests/host/test_stub_hw.py checks every kind and sequence number against
+    protocol.encode_frame), so sending allocates nothing and the stand-in needs ~100 bytes
+    instead of a 49 KB table of every frame.  A button's `held` byte assumes the other button
+    is not held (true for the scripted sessions)."""
 
     def __init__(self, uart):
         self.uart = uart
-        self.wire = bytearray(8 * 256 * _WIRE_MAX)
-        self.wlen = bytearray(8 * 256)
+        self.raw = bytearray(_RAW_MAX)
+        self.cobs = bytearray(_RAW_MAX + 2)
+        self.wire = bytearray(_WIRE_MAX)
         self.seq = 0
         self.held = 0
         self.sent = 0
+        # per kind: TYPE, LEN and the body bytes (constant; only SEQ and the CRC change)
         btn = ((PR.BTN_FORWARD, PR.ACT_PRESS, PR.HELD_FWD), (PR.BTN_FORWARD, PR.ACT_RELEASE, 0),
                (PR.BTN_BACKWARD, PR.ACT_PRESS, PR.HELD_BACK), (PR.BTN_BACKWARD, PR.ACT_RELEASE, 0))
-        for seq in range(256):
-            for k in range(8):
-                if k < _K_HEARTBEAT:
-                    b, a, h = btn[k]
-                    w = PR.encode_frame(PR.T_BUTTON, seq, PR.button_body(b, a, h))
-                else:
-                    w = PR.encode_frame(PR.T_HEARTBEAT, seq, PR.heartbeat_body(k - _K_HEARTBEAT))
-                j = (k * 256 + seq)
-                self.wlen[j] = len(w)
-                self.wire[j * _WIRE_MAX:j * _WIRE_MAX + len(w)] = w
+        self.kinds = []
+        for k in range(8):
+            if k < _K_HEARTBEAT:
+                b, a, h = btn[k]
+                self.kinds.append((PR.T_BUTTON, PR.button_body(b, a, h)))
+            else:
+                self.kinds.append((PR.T_HEARTBEAT, PR.heartbeat_body(k - _K_HEARTBEAT)))
+
+    def encode(self, kind, seq):
+        """Wire bytes of frame `kind` with sequence number `seq` into self.wire; returns their
+        count.  Allocation-free."""
+        typ, body = self.kinds[kind]
+        raw = self.raw
+        n = len(body)
+        raw[0] = PR.VERSION << 4
+        raw[1] = typ
+        raw[2] = seq
+        raw[3] = n
+        i = 0
+        while i < n:
+            raw[4 + i] = body[i]
+            i += 1
+        n += 4
+        crc = crc16_ccitt(raw, 0, n)
+        raw[n] = crc >> 8
+        raw[n + 1] = crc & 0xFF
+        n += 2
+        # COBS (frames are far shorter than 254 bytes: no 0xFF blocks)
+        cobs = self.cobs
+        code_at = 0
+        o = 1
+        i = 0
+        while i < n:
+            if raw[i] == 0:
+                cobs[code_at] = o - code_at
+                code_at = o
+            else:
+                cobs[o] = raw[i]
+            o += 1
+            i += 1
+        cobs[code_at] = o - code_at
+        # stuffing, then the delimiter
+        wire = self.wire
+        w = 0
+        i = 0
+        while i < o:
+            c = cobs[i]
+            if c == 0x24 or c == 0x25 or c == PR.ESC:
+                wire[w] = PR.ESC
+                wire[w + 1] = c ^ PR.ESC_XOR
+                w += 2
+            else:
+                wire[w] = c
+                w += 1
+            i += 1
+        wire[w] = PR.DELIM
+        return w + 1
 
     def _send(self, kind):
-        j = kind * 256 + self.seq
-        self.uart.feed(self.wire, j * _WIRE_MAX, self.wlen[j])
+        self.uart.feed(self.wire, 0, self.encode(kind, self.seq))
         self.seq = (self.seq + 1) & 0xFF
         self.sent += 1
 
@@ -282,7 +335,7 @@ class StubBoard:
             self.stp_spi.attach(self.stp_cs[i], self.stp[i])
         self.can = FakeCAN(depth=32)
         self.drives = [StubDrive(self.can, NODE_IDS[0]), StubDrive(self.can, NODE_IDS[1])]
-        self.sd = RingBlockDev(32)
+        self.sd = RingBlockDev(8)      # 4 KB: the log wraps in it (only its writes count)
         self.uart = FakeUART()
         self.crutch = Crutch(self.uart)
         self.led = FakePin(0)
@@ -335,10 +388,11 @@ class StubBoard:
         self.drives[1].tick_ms()
 
 
-def build_hw(board, ticks_us=None, ring_blocks=8):
+def build_hw(board, ticks_us=None, ring_blocks=8, ring=None):
     """The real drivers on the stub buses, wired into a DriverHw (as firmware/board.py does on
-    machine buses).  The BLE link's handler is the DriverHw itself.  ring_blocks: the SD log's
-    RAM ring (the driver's default of 8; heap_session.py passes the board's, card.py)."""
+    machine buses).  The BLE link's handler is the DriverHw itself.  ring_blocks, ring: the SD
+    log's RAM ring (the driver's default of 8 blocks on the heap; heap_session.py passes the
+    board's size, card.py, and memory outside the heap as board.py does on a pyboard)."""
     encs = []
     for i in range(4):
         e = ENC.AS5048A(board.enc_spi, board.enc_cs[i])
@@ -350,7 +404,7 @@ def build_hw(board, ticks_us=None, ring_blocks=8):
     # FakeCAN builds its per-length views of the receive buffer on the first recv(); do it now
     # (stub-side, once) rather than inside the first tick.
     board.can._make_views(drives._rxmv)
-    sdlog = SD.SdLog(board.sd, ring_blocks=ring_blocks)
+    sdlog = SD.SdLog(board.sd, ring_blocks=ring_blocks, ring=ring)
     link = BLE.BleLink(board.uart, None)
     cue = FB.Feedback(board.led, board.buzzer)
     hw = DriverHw(encs, imu, knees, drives, sdlog, link=link, cue=cue, ticks_us=ticks_us)
@@ -373,11 +427,11 @@ class StubSession(ScriptedRun):
     One step() = devices (1 ms) -> pilot -> Loop.tick() -> plant -> Loop.background()."""
 
     def __init__(self, values=None, session=DEFAULT_SESSION, ticks_us=None, max_boot_ticks=3000,
-                 boot=True, start=True, ring_blocks=8):
+                 boot=True, start=True, ring_blocks=8, ring=None):
         values = values if values is not None else P.defaults()
         seated = values[P.P_SEATED_ANGLE_DEG] * 1000 // P.TABLE[P.P_SEATED_ANGLE_DEG][3]
         self.board = StubBoard(seated)
-        self.hw = build_hw(self.board, ticks_us, ring_blocks)
+        self.hw = build_hw(self.board, ticks_us, ring_blocks, ring)
         self.loop = Loop(self.hw, values)
         self.hw.attach(self.loop)
         self.pilot = ScriptedPilot(session)

@@ -1,11 +1,16 @@
 # The whole default session on the drivers stack in a board-sized heap (`make mcu-bench`, the
 # PHOENIX_PYBV11 board: the 97 KiB a PYBv1.1 leaves for the GC heap), bring-up included:
 #
-#   micropython tests/firmware/heap_session.py [ticks=N] [ring=BLOCKS]   -> one line "HEAP {json}"
-#   python -m hil_bench.mcu run PYBV11 tests.firmware.heap_session ticks=2000   (the fast path)
+#   micropython tests/firmware/heap_session.py [ticks=N] [ring=BLOCKS] [ring_at=ADDR]
+#       -> one line "HEAP {json}"
+#   python -m hil_bench.mcu run PYBV11-FROZEN tests.firmware.heap_session ticks=2000 \
+#       ring_at=0x21400000                                       (the fast path, ~30 s)
 #
 # ticks=N stops the session after N ticks (default: the whole scripted session); ring= sets the
-# SD ring (default: the board's, firmware/card.py LOG_RING_BLOCKS: the real buffers).
+# SD ring (default: the board's, firmware/card.py LOG_RING_BLOCKS: the real buffers); ring_at=
+# puts it at that address outside the GC heap (uctypes.bytearray_at), as firmware/board.py
+# does with the CCM RAM of a pyboard (on the emulated board: PSRAM past the ROMFS partition,
+# hil_bench/mcu/boards/PHOENIX_PYBV11).
 # Records, with scalars only (a per-call sample array would not fit in 97 KiB):
 #   the firmware's imports, module by module (module objects; the bytecode stays in ROMFS or
 #   in flash when frozen), the stand-ins' imports and the stub board (not on a real board:
@@ -34,6 +39,7 @@ from firmware.compat import ticks_us, ticks_diff, heap_lock, heap_unlock, IS_MIC
 MAX_TICKS = 120000
 MIN_TICKS = 20000
 REQUIRED_FREE_PCT = 30
+BOARD_HEAP_MAX = 131072     # a heap larger than a PYBv1.1's whole SRAM is a test heap
 # the firmware's modules in dependency order (each one's import measured alone; a module's
 # figure includes the packages it is the first to import)
 MODULES = ("firmware.compat", "firmware.fixed", "firmware.kernels", "firmware.card",
@@ -47,12 +53,13 @@ MODULES = ("firmware.compat", "firmware.fixed", "firmware.kernels", "firmware.ca
 
 
 def options(argv):
-    opt = {"ticks": MAX_TICKS, "ring": -1}
+    opt = {"ticks": MAX_TICKS, "ring": -1, "ring_at": 0, "allowance": 0, "ballast": 0}
     for a in argv:
         k, _, v = a.partition("=")
         if k not in opt or not v:
-            raise SystemExit("heap_session: unknown argument %r (ticks=N, ring=BLOCKS)" % a)
-        opt[k] = int(v)
+            raise SystemExit("heap_session: unknown argument %r (ticks=N, ring=BLOCKS, "
+                             "ring_at=ADDR, allowance=BYTES, ballast=BYTES)" % a)
+        opt[k] = int(v, 0)
     return opt
 
 
@@ -87,6 +94,12 @@ def main(argv):
         from firmware import card as CARD
         ring = opt["ring"] if opt["ring"] >= 0 else CARD.LOG_RING_BLOCKS
         out["sd_ring_blocks"] = ring
+        out["sd_ring_outside_heap_at"] = opt["ring_at"]
+        ring_mem = None
+        if opt["ring_at"]:
+            import uctypes
+
+            ring_mem = uctypes.bytearray_at(opt["ring_at"], ring * CARD.BLOCK_SIZE)
         gc.collect()
         out["firmware_imports_bytes"] = used() - base
         phase = "stand-in imports"
@@ -101,9 +114,15 @@ def main(argv):
         out["stub_board_bytes"] = used() - out["after_imports_bytes"]
         board = None
         gc.collect()
+        # ballast=: heap taken away (1 KiB pieces, kept to the end) before the session is built,
+        # to find how much headroom the boot (the plan's construction: floats, scratch banks)
+        # and the session leave on this heap
+        ballast = [bytearray(1024) for _ in range(opt["ballast"] // 1024)]
+        out["ballast_bytes"] = 1024 * len(ballast)
+        gc.collect()
         phase = "session objects"
         a0 = used()
-        s = SH.StubSession(boot=False, start=False, ring_blocks=ring)
+        s = SH.StubSession(boot=False, start=False, ring_blocks=ring, ring=ring_mem)
         loop = s.loop
         gc.collect()
         out["session_objects_bytes"] = used() - a0
@@ -191,18 +210,28 @@ def main(argv):
         out["firmware_high_water_bytes"] = (out["firmware_imports_bytes"]
                                             + out["firmware_objects_bytes"]
                                             + live_peak - out["after_bring_up_start_bytes"])
-        total = out["heap_total_bytes"]
-        left = out["heap_free_at_start_bytes"] - out["firmware_high_water_bytes"]
+        # allowance=: the heap was built that much larger than the board's for the stand-ins
+        # (toolchain.py PYBV11-FROZEN-SI): the board's figures are the heap's minus it
+        total = out["heap_total_bytes"] - opt["allowance"]
+        out["stand_in_allowance_bytes"] = opt["allowance"]
+        left = out["heap_free_at_start_bytes"] - opt["allowance"] - out["firmware_high_water_bytes"]
         out["firmware_free_at_high_water_bytes"] = left
-        out["firmware_free_pct"] = (100 * left) // total if total else 0
-        out["firmware_fits_30pct"] = total > 0 and 100 * left >= REQUIRED_FREE_PCT * total
+        if 0 < total <= BOARD_HEAP_MAX:
+            out["firmware_free_pct"] = (100 * left) // total
+            out["firmware_fits_30pct"] = 100 * left >= REQUIRED_FREE_PCT * total
+        else:   # a large test heap (the -3M variants, the unix port): no board verdict
+            out["firmware_free_pct"] = None
+            out["firmware_fits_30pct"] = None
         out["stand_ins_bytes"] = out["stand_in_imports_bytes"] + out["stub_board_bytes"]
         out["fits"] = True
-    except MemoryError:
+    except MemoryError as e:
         if locked:
             heap_unlock()   # (an unmatched heap_unlock() would lock the heap: depth -1)
+        out["heap_used_at_error_bytes"] = used()
+        out["memory_error"] = str(e)       # e.g. "memory allocation failed, allocating 1056 bytes"
+        e = None                           # its traceback holds the session's frames
         # drop everything of the session so the report itself can be allocated
-        s = loop = board = SH = None
+        s = loop = board = SH = ballast = None
         for k in list(sys.modules):
             if k.startswith("firmware") or k.startswith("hil_bench"):
                 del sys.modules[k]

@@ -139,6 +139,46 @@ def test_every_record_reaches_the_card_in_order():
         assert dev.data[i] == 0xFF
 
 
+class _NoDmaDev(RamBlockDev):
+    """A card whose writeblocks() must never be handed the ring's own memory (the SD DMA of an
+    STM32F4 cannot read its CCM RAM, where the board puts the ring)."""
+
+    def __init__(self, n, ring):
+        RamBlockDev.__init__(self, n)
+        self.ring = ring
+        self.ring_writes = 0
+
+    def writeblocks(self, block_num, buf, offset=0):
+        b = buf[0]
+        self.ring[0] ^= 0xFF            # a buffer that is a view of the ring sees this change
+        if buf[0] != b:
+            self.ring_writes += 1
+        self.ring[0] ^= 0xFF
+        return RamBlockDev.writeblocks(self, block_num, buf, offset)
+
+
+def test_external_ring_outside_the_heap():
+    # the board passes a buffer of unknown content (CCM RAM after reset): the log must not depend
+    # on it being zero, and must write the card only from its own bounce buffer
+    ring = bytearray([0xA5] * (8 * S.BLOCK_SIZE + 7))
+    dev = _NoDmaDev(64, ring)
+    log = S.SdLog(dev, ring_blocks=8, ring=ring)
+    assert log.ring is ring
+    for i in range(100):
+        assert log.append(_rec(i)) == 1
+        if i % 3 == 0:
+            log.background()
+    assert log.close() == 0
+    assert dev.ring_writes == 0
+    good, bad = _blocks(dev)
+    assert bad == [] and _ticks(good) == list(range(100))
+    try:
+        S.SdLog(dev, ring_blocks=9, ring=ring)
+        assert False, "a ring buffer too small for ring_blocks was accepted"
+    except ValueError:
+        pass
+
+
 def test_ring_overflow_is_counted_and_logged():
     dev = RamBlockDev(64)
     log = S.SdLog(dev, ring_blocks=8)

@@ -172,3 +172,19 @@ def test_status_reply_is_built_from_the_one_schema(seated_session):
     bad = dict(st, extra=1)
     with pytest.raises(KeyError):
         PR.pack_status(bad)
+
+
+def test_crutch_frames_are_the_protocol_s_frames():
+    # the crutch stand-in encodes its frames itself (allocation-free): every kind and sequence
+    # number must be byte-identical to firmware/protocol.py's encoder
+    c = SH.Crutch(SH.FakeUART())
+    btn = ((PR.BTN_FORWARD, PR.ACT_PRESS, PR.HELD_FWD), (PR.BTN_FORWARD, PR.ACT_RELEASE, 0),
+           (PR.BTN_BACKWARD, PR.ACT_PRESS, PR.HELD_BACK), (PR.BTN_BACKWARD, PR.ACT_RELEASE, 0))
+    for seq in range(256):
+        for k in range(8):
+            if k < 4:
+                want = PR.encode_frame(PR.T_BUTTON, seq, PR.button_body(*btn[k]))
+            else:
+                want = PR.encode_frame(PR.T_HEARTBEAT, seq, PR.heartbeat_body(k - 4))
+            n = c.encode(k, seq)
+            assert bytes(c.wire[:n]) == want, (k, seq)
