@@ -10,10 +10,11 @@ one run of each is the figure; host load changes only how long it takes):
            share: the stub stack's cost removed with perf_tick's cost model) and on the loopback
            core, under heap_lock()
   profile  perf_tick.py profile on PYBV11-3M: instructions per stage and per driver
-  heap     tests/firmware/heap_session.py on the 97 KiB a PYBv1.1 leaves for the heap, with the
-           SD ring outside the heap as board.py places it (CCM; PSRAM on the emulated board):
-           PYBV11-FROZEN (firmware/ frozen into the image: the deployment) and PYBV11 (the
-           firmware as .mpy in ROMFS), and on PYBV11-3M (bring-up, worst background())
+  heap     tests/firmware/heap_session.py with the SD ring outside the heap as board.py places
+           it (CCM; PSRAM on the emulated board): on PYBV11-FROZEN-SI (firmware/ frozen into
+           the image, as deployed; the 97 KiB a PYBv1.1 leaves for the heap plus an allowance
+           for the stand-ins, taken off in the verdict), once with ballast (the boot's
+           headroom), and on PYBV11-3M (ROMFS .mpy: the split, bring-up, worst background())
   calib    upstream perf_bench with the N, M of published board runs (hil_bench/mcu/calib.py)
 Estimates: board us = instructions x cycles per instruction (calibration median) / MHz.
 """
@@ -54,13 +55,19 @@ TARGETS = (
 # The emulated PYBv1.1's stand-in for the F405's CCM RAM, where board.py puts the SD log's ring:
 # AN386 PSRAM past the 4 MiB ROMFS partition (hil_bench/mcu/boards/PHOENIX_PYBV11).
 RING_AT = "ring_at=0x21400000"
+ALLOWANCE = "allowance=%d" % T.STAND_IN_ALLOWANCE
 REQUIRED_FREE_PCT = 30
+# The boot (Loop: the plan's construction, floats and scratch banks on a heap the stand-ins
+# fragment) must still succeed with this much of the board heap taken away: 28 KiB ran, 32 KiB
+# did not (docs/performance.md §9.2).
+HEADROOM_BALLAST = 28672
 
 JOBS = (  # name, variant, module, argv, timeout s
     ("ticks_m4", "PYBV11-3M", "tests.firmware.perf_tick", ("ticks", "1"), 3600),
     ("profile_m4", "PYBV11-3M", "tests.firmware.perf_tick", ("profile",), 3600),
-    ("heap_board", "PYBV11-FROZEN", "tests.firmware.heap_session", (RING_AT,), 3600),
-    ("heap_board_romfs", "PYBV11", "tests.firmware.heap_session", (RING_AT,), 3600),
+    ("heap_board", "PYBV11-FROZEN-SI", "tests.firmware.heap_session", (RING_AT, ALLOWANCE), 3600),
+    ("heap_board_headroom", "PYBV11-FROZEN-SI", "tests.firmware.heap_session",
+     (RING_AT, ALLOWANCE, "ticks=2000", "ballast=%d" % HEADROOM_BALLAST), 3600),
     ("heap_m4", "PYBV11-3M", "tests.firmware.heap_session", (RING_AT,), 3600),
     ("ticks_m7", "H743-3M", "tests.firmware.perf_tick", ("ticks", "1"), 3600),
 )
@@ -199,8 +206,9 @@ def build_report(results, elapsed):
             "viper_kernels": t["viper_kernels"],
             "stub_costs_instructions": {k: v for k, v in t["stub_costs_ns"].items()},
         }
-    heap = {"board_heap": r.get("heap_board"), "board_heap_romfs": r.get("heap_board_romfs"),
+    heap = {"board_heap": r.get("heap_board"), "board_heap_headroom": r.get("heap_board_headroom"),
             "split_3mib_heap": r.get("heap_m4")}
+    hh = r.get("heap_board_headroom") or {}
     hm = r.get("heap_m4") or {}
     hb = r.get("heap_board") or {}
     if hb.get("fits"):
@@ -214,8 +222,10 @@ def build_report(results, elapsed):
             "free_pct": hb["firmware_free_pct"],
             "required_free_pct": REQUIRED_FREE_PCT,
             "passes": bool(hb["firmware_fits_30pct"]),
-            "session_with_stand_ins_fits": True,
             "stand_ins_bytes": hb["stand_ins_bytes"],
+            "stand_in_allowance_bytes": hb["stand_in_allowance_bytes"],
+            "boot_with_ballast_bytes": hh.get("ballast_bytes"),
+            "boot_with_ballast_fits": bool(hh.get("fits")),
         }
     bring = {}
     if hm.get("fits"):
@@ -273,19 +283,22 @@ def table(rep):
                  % (b["worst_background_instructions"], b["worst_background_at_session_tick"]))
     h = rep["heap"]
     hm = h.get("split_3mib_heap") or {}
-    for key, label in (("board_heap", "frozen firmware"), ("board_heap_romfs", "ROMFS .mpy")):
+    for key, label in (("board_heap", "frozen firmware"),
+                       ("board_heap_headroom", "frozen firmware, 2000 ticks with ballast")):
         hb = h.get(key) or {}
         if not hb:
             continue
-        L.append("heap on the PYBV11 board, %s (%d B, %d B free at boot): firmware imports %s B, "
-                 "objects %s B, high-water %s B, free at it %s %%; stand-ins %s B; session: %s" % (
-                     label, hb.get("heap_total_bytes", 0), hb.get("heap_free_at_start_bytes", 0),
+        L.append("heap on the PYBV11 board + %s B for the stand-ins, %s (%d B, %d B free at boot, "
+                 "ballast %s B): firmware imports %s B, objects %s B, high-water %s B, free at it "
+                 "%s %%; stand-ins %s B; session: %s" % (
+                     hb.get("stand_in_allowance_bytes"), label, hb.get("heap_total_bytes", 0),
+                     hb.get("heap_free_at_start_bytes", 0), hb.get("ballast_bytes"),
                      hb.get("firmware_imports_bytes"), hb.get("firmware_objects_bytes"),
                      hb.get("firmware_high_water_bytes"), hb.get("firmware_free_pct"),
                      hb.get("stand_ins_bytes"),
                      "fits" if hb.get("fits") else "MemoryError in " + str(hb.get("memory_error_in"))))
     if hm.get("fits"):
-        L.append("heap split (3 MiB guest): firmware imports %d B, firmware objects %d B, "
+        L.append("heap split (3 MiB guest, ROMFS .mpy): firmware imports %d B, firmware objects %d B, "
                  "stand-ins %d B (+%d B imports), live high-water %d B" % (
                      hm["firmware_imports_bytes"], hm["firmware_objects_bytes"],
                      hm["stub_board_bytes"], hm["stand_in_imports_bytes"],
@@ -293,10 +306,12 @@ def table(rep):
     v = h.get("pybv11_verdict")
     if v:
         L.append("PYBv1.1 heap verdict: firmware high-water %d B of a %d B heap: %d B = %d %% "
-                 "free (required >= %d %%): %s" % (
+                 "free (required >= %d %%): %s; boot with %s B of ballast: %s" % (
                      v["firmware_high_water_bytes"], v["heap_bytes"],
                      v["free_at_firmware_high_water_bytes"], v["free_pct"],
-                     v["required_free_pct"], "PASS" if v["passes"] else "FAIL"))
+                     v["required_free_pct"], "PASS" if v["passes"] else "FAIL",
+                     v["boot_with_ballast_bytes"],
+                     "runs" if v["boot_with_ballast_fits"] else "MemoryError"))
     for v, c in rep.get("clock_check", {}).items():
         if c:
             L.append("clock check on %s: %d passes of a 2-instruction asm_thumb loop read as %d us "
@@ -336,7 +351,9 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.jobs < 1:
         ap.error("--jobs must be >= 1")
-    variants = [v for v in T.VARIANTS if not (a.no_m7 and v.startswith("H743"))]
+    # the variants the jobs and the calibrations run on (not every variant toolchain.py knows)
+    used = set(j[1] for j in JOBS) | {"PYBV11-3M", "H743-3M"}
+    variants = [v for v in T.VARIANTS if v in used and not (a.no_m7 and v.startswith("H743"))]
     try:
         T.setup(variants)
         fix_inputs(variants)
