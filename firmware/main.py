@@ -13,7 +13,15 @@ micropython.alloc_emergency_exception_buf(200)
 
 
 def load_dmp_image(path=DMP_IMAGE_PATH):
-    """The InvenSense DMP image is not redistributable: the user provisions it (docs/deploy.md)."""
+    """The InvenSense DMP image is not redistributable: the user provisions it (docs/deploy.md
+    §4), either frozen into their own board build as module `phoenix_dmp` (IMAGE = the bytes;
+    kept in flash, no heap, and the only way on a build without /flash, §3) or as a file."""
+    try:
+        from phoenix_dmp import IMAGE
+
+        return IMAGE
+    except ImportError:
+        pass
     try:
         with open(path, "rb") as f:
             return f.read()
