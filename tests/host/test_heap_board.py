@@ -1,0 +1,56 @@
+"""The firmware in a PYBv1.1's heap (issue 13): on the emulated board, frozen as deployed, with
+the SD ring outside the heap as firmware/board.py places it, the stand-ins counted apart
+(PYBV11-FROZEN-SI: the board's heap plus their allowance), the firmware leaves >= 30 % of the
+board's 97 KiB heap free at its high-water, and the boot still succeeds with 28 KiB of ballast
+(docs/performance.md §9.2).  2000 session ticks (the fast path; `make mcu-bench` runs the whole
+session).  Checked against the heap the guest's own gc reports, not against the firmware."""
+import json
+import os
+
+import pytest
+
+VARIANT = "PYBV11-FROZEN-SI"
+RING_AT = "ring_at=0x21400000"
+PYBV11_HEAP = 97024        # gc.mem_alloc() + gc.mem_free() on the PHOENIX_PYBV11 board
+
+
+def _run(*args):
+    from hil_bench.mcu import guest, toolchain
+
+    try:
+        toolchain.setup([VARIANT])
+    except toolchain.Missing as e:
+        if os.environ.get("PHOENIX_REQUIRE_MCU"):
+            pytest.fail(str(e))
+        pytest.skip(str(e))
+    argv = ("ticks=2000", RING_AT, "allowance=%d" % toolchain.STAND_IN_ALLOWANCE) + args
+    out, _ = guest.run_module(VARIANT, "tests.firmware.heap_session", argv, timeout=600)
+    line = [ln for ln in out.splitlines() if ln.startswith("HEAP ")]
+    assert line, out
+    return json.loads(line[-1][5:])
+
+
+@pytest.fixture(scope="module")
+def heap():
+    return _run()
+
+
+def test_firmware_leaves_30_percent_of_the_board_heap(heap):
+    h = heap
+    assert h["fits"], h
+    # the larger heap also carries the GC's tables for the allowance, so its board-equivalent
+    # (heap - allowance) is a little smaller than the real board's: the verdict is conservative
+    board = h["heap_total_bytes"] - h["stand_in_allowance_bytes"]
+    assert PYBV11_HEAP - 2048 <= board <= PYBV11_HEAP
+    # the stand-ins fit in their allowance, so the firmware had no more than a board's heap
+    assert h["stand_ins_bytes"] <= h["stand_in_allowance_bytes"]
+    assert h["sd_ring_blocks"] == 96 and h["sd_ring_outside_heap_at"] == 0x21400000
+    free = h["heap_free_at_start_bytes"] - h["stand_in_allowance_bytes"] - h["firmware_high_water_bytes"]
+    assert 100 * free >= 30 * board, h
+    assert h["firmware_fits_30pct"] is True
+
+
+def test_boot_with_28_kib_of_ballast():
+    h = _run("ballast=28672")
+    assert h["fits"], h
+    assert h["ballast_bytes"] == 28672
