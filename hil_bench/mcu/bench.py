@@ -215,8 +215,10 @@ def build_report(results, elapsed):
         # the deployment (frozen firmware, ring in CCM) on the board-sized heap, the stand-ins
         # counted apart: what the firmware leaves free at its high-water
         heap["pybv11_verdict"] = {
-            "heap_bytes": hb["heap_total_bytes"],
-            "heap_free_at_boot_bytes": hb["heap_free_at_start_bytes"],
+            # board-equivalent: the variant's heap minus the stand-ins' allowance
+            "heap_bytes": hb["heap_total_bytes"] - hb["stand_in_allowance_bytes"],
+            "heap_free_at_boot_bytes": (hb["heap_free_at_start_bytes"]
+                                        - hb["stand_in_allowance_bytes"]),
             "firmware_high_water_bytes": hb["firmware_high_water_bytes"],
             "free_at_firmware_high_water_bytes": hb["firmware_free_at_high_water_bytes"],
             "free_pct": hb["firmware_free_pct"],
@@ -296,17 +298,18 @@ def table(rep):
                      hb.get("firmware_imports_bytes"), hb.get("firmware_objects_bytes"),
                      hb.get("firmware_high_water_bytes"), hb.get("firmware_free_pct"),
                      hb.get("stand_ins_bytes"),
-                     "fits" if hb.get("fits") else "MemoryError in " + str(hb.get("memory_error_in"))))
+                     "fits" if hb.get("fits")
+                     else "MemoryError in " + str(hb.get("memory_error_in"))))
     if hm.get("fits"):
-        L.append("heap split (3 MiB guest, ROMFS .mpy): firmware imports %d B, firmware objects %d B, "
-                 "stand-ins %d B (+%d B imports), live high-water %d B" % (
+        L.append("heap split (3 MiB guest, ROMFS .mpy): firmware imports %d B, firmware objects "
+                 "%d B, stand-ins %d B (+%d B imports), live high-water %d B" % (
                      hm["firmware_imports_bytes"], hm["firmware_objects_bytes"],
                      hm["stub_board_bytes"], hm["stand_in_imports_bytes"],
                      hm["heap_live_peak_bytes"]))
     v = h.get("pybv11_verdict")
     if v:
-        L.append("PYBv1.1 heap verdict: firmware high-water %d B of a %d B heap: %d B = %d %% "
-                 "free (required >= %d %%): %s; boot with %s B of ballast: %s" % (
+        L.append("PYBv1.1 heap verdict: firmware high-water %d B of a %d B (board-equivalent) "
+                 "heap: %d B = %d %% free (required >= %d %%): %s; boot with %s B of ballast: %s" % (
                      v["firmware_high_water_bytes"], v["heap_bytes"],
                      v["free_at_firmware_high_water_bytes"], v["free_pct"],
                      v["required_free_pct"], "PASS" if v["passes"] else "FAIL",

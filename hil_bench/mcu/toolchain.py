@@ -214,7 +214,8 @@ def firmware(variant, src=None):
     # a -FROZEN variant freezes firmware/ instead
     frozen = []
     if is_frozen(variant):
-        frozen = ["FROZEN_MANIFEST=" + str(frozen_manifest(out)), "MPY_LIB_DIR=" + str(empty_mpy_lib())]
+        frozen = ["FROZEN_MANIFEST=" + str(frozen_manifest(out)),
+                  "MPY_LIB_DIR=" + str(empty_mpy_lib())]
     _run(["make", "-C", str(src / "ports" / "qemu"), "-j", _jobs(), "BOARD=" + board,
           "BOARD_DIR=" + str(bdir), "BUILD=" + str(out)] + (frozen or ["FROZEN_MANIFEST="])
          + list(extra))

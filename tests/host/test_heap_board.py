@@ -45,7 +45,8 @@ def test_firmware_leaves_30_percent_of_the_board_heap(heap):
     # the stand-ins fit in their allowance, so the firmware had no more than a board's heap
     assert h["stand_ins_bytes"] <= h["stand_in_allowance_bytes"]
     assert h["sd_ring_blocks"] == 96 and h["sd_ring_outside_heap_at"] == 0x21400000
-    free = h["heap_free_at_start_bytes"] - h["stand_in_allowance_bytes"] - h["firmware_high_water_bytes"]
+    free = (h["heap_free_at_start_bytes"] - h["stand_in_allowance_bytes"]
+            - h["firmware_high_water_bytes"])
     assert 100 * free >= 30 * board, h
     assert h["firmware_fits_30pct"] is True
 
