@@ -57,9 +57,14 @@ def options(argv):
     for a in argv:
         k, _, v = a.partition("=")
         if k not in opt or not v:
-            raise SystemExit("heap_session: unknown argument %r (ticks=N, ring=BLOCKS, "
-                             "ring_at=ADDR, allowance=BYTES, ballast=BYTES)" % a)
-        opt[k] = int(v, 0)
+            print("heap_session: unknown argument %r (ticks=N, ring=BLOCKS, ring_at=ADDR, "
+                  "allowance=BYTES, ballast=BYTES)" % a)
+            raise SystemExit(2)
+        try:
+            opt[k] = int(v, 0)
+        except ValueError:
+            print("heap_session: %s=%r is not an integer" % (k, v))
+            raise SystemExit(2)
     return opt
 
 
