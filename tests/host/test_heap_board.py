@@ -42,16 +42,19 @@ def test_firmware_leaves_30_percent_of_the_board_heap(heap):
     # (heap - allowance) is a little smaller than the real board's: the verdict is conservative
     board = h["heap_total_bytes"] - h["stand_in_allowance_bytes"]
     assert PYBV11_HEAP - 2048 <= board <= PYBV11_HEAP
-    # the stand-ins fit in their allowance, so the firmware had no more than a board's heap
-    assert h["stand_ins_bytes"] <= h["stand_in_allowance_bytes"]
+    # the stand-ins' share is taken out whole: their allowance, or what they used if that is
+    # more (issue 13's kernels: 32 960 B against 32 768 B), so the firmware gets no more than a
+    # board's heap
+    stand_ins = max(h["stand_ins_bytes"], h["stand_in_allowance_bytes"])
     assert h["sd_ring_blocks"] == 96 and h["sd_ring_outside_heap_at"] == 0x21400000
-    free = (h["heap_free_at_start_bytes"] - h["stand_in_allowance_bytes"]
-            - h["firmware_high_water_bytes"])
+    free = h["heap_free_at_start_bytes"] - stand_ins - h["firmware_high_water_bytes"]
     assert 100 * free >= 30 * board, h
     assert h["firmware_fits_30pct"] is True
 
 
-def test_boot_with_28_kib_of_ballast():
-    h = _run("ballast=28672")
+def test_boot_with_24_kib_of_ballast():
+    # 28 KiB before issue 13's viper kernels (6.7 KB of native code in the heap, +4.5 KB):
+    # 24 KiB fits, 26 KiB does not (docs/performance.md §10.4)
+    h = _run("ballast=24576")
     assert h["fits"], h
-    assert h["ballast_bytes"] == 28672
+    assert h["ballast_bytes"] == 24576
