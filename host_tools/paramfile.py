@@ -246,10 +246,13 @@ def rule_text(pid, values, inconsistent):
                 "knee_unlock_lead_ms (%.0f ms), or every scheduled clutch change would be "
                 "reported as a knee fault" % (v[P.P_KNEE_LOCK_TIMEOUT_MS],
                                               v[P.P_KNEE_LOCK_LEAD_MS], v[P.P_KNEE_UNLOCK_LEAD_MS]))
-    segs = [p for p in _SEGMENTS if p in inconsistent and values[p] == 0] \
-        if pid in _SEGMENTS or pid == P.P_PILOT_HEIGHT_M else []
-    if pid in _SEGMENTS:
-        segs = [pid] if pid in segs else []
+    # rule 3: a length derived from the height (stored 0) outside the brace range; the height's
+    # line explains every such length, a length's line only itself
+    derived_bad = [p for p in _SEGMENTS if p in inconsistent and values[p] == 0]
+    if pid == P.P_PILOT_HEIGHT_M:
+        segs = derived_bad
+    else:
+        segs = [pid] if pid in derived_bad else []
     texts = []
     for seg in segs:
         r = row(seg)
