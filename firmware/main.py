@@ -12,21 +12,21 @@ from firmware.drivers.mpu9250 import DMP_IMAGE_PATH
 micropython.alloc_emergency_exception_buf(200)
 
 
-def load_dmp_image(path=DMP_IMAGE_PATH):
-    """The InvenSense DMP image is not redistributable: the user provisions it (docs/deploy.md
-    §4), either frozen into their own board build as module `phoenix_dmp` (IMAGE = the bytes;
-    kept in flash, no heap, and the only way on a build without /flash, §3) or as a file."""
-    try:
-        from phoenix_dmp import IMAGE
+# Where the provisioned image may be (docs/deploy.md §3-§4): the board's ROMFS partition, read
+# in place from flash (the only place on a build without /flash), then the /flash filesystem.
+ROM_DMP_IMAGE_PATH = "/rom/mpu9250_dmp.bin"
 
-        return IMAGE
-    except ImportError:
-        pass
-    try:
-        with open(path, "rb") as f:
-            return f.read()
-    except OSError:
-        return None
+
+def load_dmp_image(paths=(ROM_DMP_IMAGE_PATH, DMP_IMAGE_PATH)):
+    """The InvenSense DMP image is not redistributable: the user provisions it as a file
+    (docs/deploy.md §4).  The first of `paths` that opens is read; None if there is none."""
+    for path in paths:
+        try:
+            with open(path, "rb") as f:
+                return f.read()
+        except OSError:
+            pass
+    return None
 
 
 def main():
