@@ -49,7 +49,7 @@ from firmware.compat import ticks_us, ticks_diff, IS_MICROPYTHON, HAVE_VIPER
 from firmware import kernels as K
 from firmware import params as P
 from firmware.control import gait
-from hil_bench.stand_ins.stub_hw import StubSession
+from hil_bench.stand_ins.stub_hw import StubSession, imu_packet, PITCH_MDEG
 from hil_bench.stand_ins.session import Session
 from hil_bench.stand_ins.scripted_pilot import DEFAULT_SESSION, ANY
 from firmware.control import fsm as F
@@ -67,6 +67,7 @@ except (ImportError, AttributeError):
     def _unlock():
         return 0
 
+IMU_PKT = imu_packet(PITCH_MDEG)
 MAX_TICKS = 120000
 MIN_TICKS = 20000
 
@@ -185,6 +186,9 @@ def stub_costs(n=2000):
                 cs(1)
         return f
 
+    st = b.imu
+    st._head = 0           # an empty FIFO (the session may have left part of a packet in it)
+    st._n = 0
     base3 = _loop_cost_ns(native3, n)
     base1 = _loop_cost_ns(native1, n)
     base2 = _loop_cost_ns(native2, n)
@@ -194,6 +198,36 @@ def stub_costs(n=2000):
     imu29 = _loop_cost_ns(txn(b.imu_cs.value, b.imu_spi.write_readinto, tx29, rx29), n) - base3
     imu_byte = (imu29 - imu3) // 26
     imu_txn = imu3 - 3 * imu_byte
+    # A FIFO byte that pops a packet byte costs the stub more than one read from an empty FIFO
+    # (the 29-byte burst above): the extra per popped byte, from bursts that each read one
+    # whole packet pushed (untimed) before it.  Without it ~60 k instructions per DMP packet
+    # of the stub's work stayed in the firmware share (docs/performance.md §10.7).
+    pkt = b.imu_pkt
+    imu_cs = b.imu_cs.value
+    imu_wr = b.imu_spi.write_readinto
+
+    def pops_timed(k):
+        tot = 0
+        for _ in range(k):
+            st.push(pkt, 28)
+            t0 = ticks_us()
+            imu_cs(0)
+            imu_wr(tx29, rx29)
+            imu_cs(1)
+            tot += ticks_diff(ticks_us(), t0)
+        return tot
+
+    def empty_burst_timed(k):
+        tot = 0
+        for _ in range(k):
+            t0 = ticks_us()
+            imu_cs(0)
+            imu_wr(tx29, rx29)
+            imu_cs(1)
+            tot += ticks_diff(ticks_us(), t0)
+        return tot
+
+    imu_pop = (_min_trials(pops_timed, n) - _min_trials(empty_burst_timed, n)) * 1000 // (n * 28)
     # CAN: RPDO sends (the drive stub stores the command), SYNC (each drive stub answers with
     # TPDO1 + TPDO2 into the RX FIFO), recv of one frame, any(), state()
     can = b.can
@@ -262,6 +296,7 @@ def stub_costs(n=2000):
     recv_ns = (tot * 1000 // n - empty_ns - any_ns) * n // frames - any_ns - base2
     state_ns = _loop_cost_ns(states, n) - base1
     out = {"enc_txn": enc, "stp_txn": stp, "imu_txn": imu_txn, "imu_byte": imu_byte,
+           "imu_pop": imu_pop,
            "can_rpdo": rpdo_ns, "can_sync": sync_ns, "can_recv": recv_ns, "can_any": any_ns,
            "can_state": state_ns, "native_call3": base3}
     for k in out:
@@ -288,6 +323,7 @@ class Counters:
         v[4] = b.can.sent
         v[5] = m.sync_count
         v[6] = m.rx_frames
+        v[7] = b.imu.pops
 
 
 def stub_ns(c, a, b):
@@ -297,9 +333,155 @@ def stub_ns(c, a, b):
     n_rx = b[6] - a[6]
     ns = (b[0] - a[0]) * c["enc_txn"] + (b[1] - a[1]) * c["stp_txn"]
     ns += (b[2] - a[2]) * c["imu_txn"] + (b[3] - a[3]) * c["imu_byte"]
+    ns += (b[7] - a[7]) * c["imu_pop"]
     ns += n_sync * (c["can_sync"] + c["can_state"]) + (n_sent - n_sync) * c["can_rpdo"]
     ns += n_rx * c["can_recv"] + (n_rx + 1) * c["can_any"]
     return ns
+
+
+# ------------------------------------------------------------------ cost-model residue
+def _timed_calls(fn, prep, n):
+    """Sum of the ticks_us of n calls of fn() (heap locked), prep(k) run untimed before call k."""
+    tot = 0
+    for k in range(n):
+        prep(k)
+        _lock()
+        t0 = ticks_us()
+        fn()
+        tot += ticks_diff(ticks_us(), t0)
+        _unlock()
+    return tot
+
+
+def residue(costs, n=400):
+    """The cost model's error, per driver call: the firmware share by the model (raw minus
+    transfers x the microbenchmarked stub costs) against the same calls on a null bus, where
+    chip select and write_readinto are native no-op calls ([].count, {}.get: what the model
+    leaves in the firmware share) and the reply buffers hold the replies the stub gave,
+    replayed untimed before each call.  ns per call: model, null, residue = model - null."""
+    s = StubSession()
+    b = s.board
+    hw = s.hw
+    c1 = [].count
+    c2 = {}.get
+    out = {}
+
+    def nothing(k):
+        return None
+
+    # --- IMU poll with a DMP packet, and without one (FIFO count only)
+    imu = hw.imu
+    st = b.imu
+    spi = b.imu_spi
+    pkt = b.imu_pkt
+    st._head = 0
+    st._n = 0
+    imu.poll_ms = 0                    # no ageing into F_STALE while the test polls
+
+    def push(k):
+        st.push(pkt, 28)
+
+    for with_pkt in (1, 0):
+        prep = push if with_pkt else nothing
+        p0 = imu.packets
+        t0 = spi.transfers
+        y0 = spi.bytes
+        q0 = st.pops
+        raw = _timed_calls(imu.poll, prep, n)
+        got = imu.packets - p0
+        txn = spi.transfers - t0
+        nb = spi.bytes - y0
+        model = (raw * 1000 - txn * costs["imu_txn"] - nb * costs["imu_byte"]
+                 - (st.pops - q0) * costs["imu_pop"]) // n
+        pitch = imu.pitch_mdeg
+        wr = imu._wr
+        cs = imu._cs
+        imu._cs = c1
+        imu._wr = c2
+        r3 = imu._r3
+        r3[0] = 0
+        r3[1] = 0
+        r3[2] = 28 if with_pkt else 0
+        rp = imu._rp
+        for i in range(28):
+            rp[1 + i] = pkt[i]
+        p1 = imu.packets
+        null = _timed_calls(imu.poll, nothing, n) * 1000 // n
+        same = (imu.packets - p1 == got) and imu.pitch_mdeg == pitch
+        imu._cs = cs
+        imu._wr = wr
+        out["imu_poll_packet" if with_pkt else "imu_poll_empty"] = {
+            "model_ns": model, "null_ns": null, "residue_ns": model - null, "same_work": same,
+            "stub_txn_per_call": txn / n, "stub_bytes_per_call": nb / n,
+            "raw_ns": raw * 1000 // n}
+
+    # --- resting clutch poll (LOCKED after bring-up): the stub's replies recorded, replayed
+    k = hw.knees[0]
+    spi = b.stp_spi
+    reps = [bytearray(5) for _ in range(n)]
+    rr = k._r
+
+    t0 = spi.transfers
+    raw = 0
+    for i in range(n):
+        _lock()
+        a = ticks_us()
+        k.poll()
+        raw += ticks_diff(ticks_us(), a)
+        _unlock()
+        reps[i][:] = rr
+    txn = spi.transfers - t0
+    model = (raw * 1000 - txn * costs["stp_txn"]) // n
+    st0 = k.lock_state
+    f0 = k.flags
+    wr = k._xfer_spi
+    cs = k._cs
+    k._xfer_spi = c2
+    k._cs = c1
+
+    def replay(i):
+        rr[:] = reps[i]
+
+    null = _timed_calls(k.poll, replay, n) * 1000 // n
+    k._xfer_spi = wr
+    k._cs = cs
+    out["clutch_poll_resting"] = {"model_ns": model, "null_ns": null, "residue_ns": model - null,
+                                  "same_work": k.lock_state == st0 and k.flags == f0,
+                                  "stub_txn_per_call": txn / n, "raw_ns": raw * 1000 // n}
+
+    # --- encoder read, common path (no DIAG frame: the interleave pushed out of the test)
+    e = hw.enc[2]
+    spi = b.enc_spi
+    e._diag_left = 1 << 20
+    ex = e._rx
+    reps = [bytearray(2) for _ in range(n)]
+    t0 = spi.transfers
+    raw = 0
+    for i in range(n):
+        _lock()
+        a = ticks_us()
+        e.read()
+        raw += ticks_diff(ticks_us(), a)
+        _unlock()
+        reps[i][:] = ex
+    txn = spi.transfers - t0
+    model = (raw * 1000 - txn * costs["enc_txn"]) // n
+    m0 = e.mdeg
+    wr = e._wr
+    cs = e._cs
+    e._wr = c2
+    e._cs = c1
+
+    def replay_e(i):
+        ex[:] = reps[i]
+
+    null = _timed_calls(e.read, replay_e, n) * 1000 // n
+    e._wr = wr
+    e._cs = cs
+    out["encoder_read"] = {"model_ns": model, "null_ns": null, "residue_ns": model - null,
+                           "same_work": e.mdeg == m0, "stub_txn_per_call": txn / n,
+                           "raw_ns": raw * 1000 // n}
+    return out
 
 
 # ------------------------------------------------------------------ ticks
@@ -740,6 +922,7 @@ def profile(costs):
     enc_stub = (bb[0] - a[0]) * costs["enc_txn"]
     stp_stub = (bb[1] - a[1]) * costs["stp_txn"]
     imu_stub = (bb[2] - a[2]) * costs["imu_txn"] + (bb[3] - a[3]) * costs["imu_byte"]
+    imu_stub += (bb[7] - a[7]) * costs["imu_pop"]
     z = [0] * 8
     can_stub = stub_ns(costs, z, [0, 0, 0, 0, bb[4] - a[4], bb[5] - a[5], bb[6] - a[6], 0])
     stub_by_stage = {"sensors.encoders": enc_stub, "sensors.knees": stp_stub,
@@ -976,6 +1159,29 @@ def kernels_equal():
                 or pa[1] != pb[1] or va[0] != vb[0] or va[1] != vb[1]):
             bad += 1
     out["tpdo2_mdeg"] = [4000, bad]
+    from firmware.drivers import mpu9250 as IMU
+    r = bytearray(1 + IMU.PACKET_LEN)
+    qa = array("i", [0] * 4)
+    qb = array("i", [0] * 4)
+    na = array("i", [0, 0])
+    nb = array("i", [0, 0])
+    bad = n = 0
+    for i in range(3000):
+        for j in range(1, 17):
+            seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
+            r[j] = (seed >> 11) & 0xFF
+        if i & 1:
+            # a valid packet: the stand-in's (5 deg pitch) with its low bytes varied
+            p = IMU_PKT
+            for j in range(16):
+                r[1 + j] = p[j] if (j & 3) < 2 else r[1 + j]
+        for mount in (0, 1):
+            n += 1
+            a = IMU.dmp_quat_plain(r, mount, qa, na)
+            if (a != K.dmp_quat(r, mount, qb, nb) or list(qa) != list(qb)
+                    or list(na) != list(nb)):
+                bad += 1
+    out["dmp_quat"] = [n, bad]
     return out
 
 
@@ -1006,6 +1212,10 @@ def main(argv):
         out["background"] = background_and_heap()
     elif mode == "kernels":
         out["kernels_equal"] = kernels_equal()
+    elif mode == "residue":
+        costs = stub_costs()
+        out["stub_costs_ns"] = costs
+        out["residue"] = residue(costs)
     elif mode == "calib":
         out["calibration"] = calib()
     else:

@@ -31,6 +31,7 @@ class StubMPU9250:
         self.fifo_resets = 0
         self.dmp_resets = 0
         self.image_verified = 0
+        self.pops = 0          # FIFO bytes read out (the bench's cost model counts them)
         self._reset_regs()
         self._wrapped = 0
         self._first = 0
@@ -140,6 +141,7 @@ class StubMPU9250:
         if a == 0x74:
             if self._n == 0:
                 return 0
+            self.pops += 1
             size = self.fifo_size()
             v = self.fifo[self._head]
             self._head = (self._head + 1) % size
