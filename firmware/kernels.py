@@ -281,6 +281,47 @@ def gather(dst: ptr32, src: ptr32, pairs: ptr8, n: int):
         i += 1
 
 @micropython.viper
+def dmp_quat(r: ptr8, mount: int, q: ptr32, nd: ptr32) -> int:
+    # firmware/drivers/mpu9250.py dmp_quat_plain step for step: the DMP packet in r[1:] ->
+    # Q14 quaternion (magnitude window, mounting remap) into q[0..3] and the pitch's atan2
+    # arguments into nd[0], nd[1]; 0 (q, nd untouched) if the packet fails the checks
+    w = ((r[1] << 8) | r[2]) - ((r[1] & 0x80) << 9) + (r[3] >> 7)
+    x = ((r[5] << 8) | r[6]) - ((r[5] & 0x80) << 9) + (r[7] >> 7)
+    y = ((r[9] << 8) | r[10]) - ((r[9] & 0x80) << 9) + (r[11] >> 7)
+    z = ((r[13] << 8) | r[14]) - ((r[13] & 0x80) << 9) + (r[15] >> 7)
+    if w > 16900 or w < -16900 or x > 16900 or x < -16900:
+        return 0
+    if y > 16900 or y < -16900 or z > 16900 or z < -16900:
+        return 0
+    s = w * w + x * x
+    if s > 285212672:
+        return 0
+    s += y * y
+    if s > 285212672:
+        return 0
+    s += z * z
+    if s < 251658240 or s > 285212672:
+        return 0
+    if mount == 1:
+        bw = (w + x - y - z + 1) >> 1
+        bx = (x + y - w - z + 1) >> 1
+        by = (w - x + y - z + 1) >> 1
+        bz = (w + x + y + z + 1) >> 1
+        w = bw
+        x = bx
+        y = by
+        z = bz
+    q[0] = w
+    q[1] = x
+    q[2] = y
+    q[3] = z
+    xx = x * x
+    yy = y * y
+    nd[0] = (w * y - x * z) << 1
+    nd[1] = w * w + xx + yy + z * z - ((xx + yy) << 1)
+    return 1
+
+@micropython.viper
 def pack_record(buf: ptr8, off: int, rec: ptr32):
     # fields 0, 1: int32
     v = rec[0]
@@ -394,6 +435,7 @@ spline_sample = None
 pd_torque = None
 gather = None
 tpdo2_mdeg = None
+dmp_quat = None
 pack_record = None
 atan2_mdeg = None
 
@@ -411,6 +453,7 @@ if HAVE_VIPER:
     pd_torque = _ns["pd_torque"]
     gather = _ns["gather"]
     tpdo2_mdeg = _ns["tpdo2_mdeg"]
+    dmp_quat = _ns["dmp_quat"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]
     _ns = None

@@ -97,6 +97,56 @@ FIFO_RESET_MS = const(50)      # FS §3: wait 50 ms between FIFO_RST|DMP_RST and
 _AGE_CAP = const(0x3FFFFFF)
 
 
+def dmp_quat_plain(r, mount, q, nd):
+    """The DMP packet in r[1:] -> body-frame Q14 quaternion into q[0..3] and the torso pitch's
+    atan2 arguments into nd[0] (y), nd[1] (x); 1 if accepted, 0 (q, nd untouched) if it fails
+    the magnitude check (FS §6).  Plain twin of kernels.dmp_quat (test_kernels.py)."""
+    # Q30 int32 -> Q14, rounded: the high int16 word plus bit 15 of the low word.  Done on
+    # bytes so no intermediate reaches 2**30 on a 31-bit small-int port.
+    w = ((r[1] << 8) | r[2]) - ((r[1] & 0x80) << 9) + (r[3] >> 7)
+    x = ((r[5] << 8) | r[6]) - ((r[5] & 0x80) << 9) + (r[7] >> 7)
+    y = ((r[9] << 8) | r[10]) - ((r[9] & 0x80) << 9) + (r[11] >> 7)
+    z = ((r[13] << 8) | r[14]) - ((r[13] & 0x80) << 9) + (r[15] >> 7)
+    if w > _Q14_MAX or w < -_Q14_MAX or x > _Q14_MAX or x < -_Q14_MAX:
+        return 0
+    if y > _Q14_MAX or y < -_Q14_MAX or z > _Q14_MAX or z < -_Q14_MAX:
+        return 0
+    s = w * w + x * x  # each square <= 2.86e8, partial sums checked before they grow
+    if s > QUAT_SUM_MAX:
+        return 0
+    s += y * y
+    if s > QUAT_SUM_MAX:
+        return 0
+    s += z * z
+    if s < QUAT_SUM_MIN or s > QUAT_SUM_MAX:
+        return 0
+    if mount == MOUNT_BACK_VERTICAL:
+        # q_body = q_chip (x) m, m = (1, -1, 1, 1) / 2 (FS §8)
+        bw = (w + x - y - z + 1) >> 1
+        bx = (-w + x + y - z + 1) >> 1
+        by = (w - x + y - z + 1) >> 1
+        bz = (w + x + y + z + 1) >> 1
+        w = bw
+        x = bx
+        y = by
+        z = bz
+    q[0] = w
+    q[1] = x
+    q[2] = y
+    q[3] = z
+    # Singularity-free trunk pitch (FS §8): atan2(2(wy - xz), |q|^2 - 2(x^2 + y^2)), Q28.
+    # |wy - xz| <= |q|^2 / 2, so both arguments are <= |q|^2 < 2.9e8 < 2**29.
+    xx = x * x
+    yy = y * y
+    nd[0] = (w * y - x * z) << 1
+    nd[1] = w * w + xx + yy + z * z - ((xx + yy) << 1)
+    return 1
+
+
+# decode + check + remap of a packet: one viper call where the runtime has it (kernels.py)
+dmp_quat = _K.dmp_quat or dmp_quat_plain
+
+
 def _default_delay_ms(ms):
     import time
     try:
@@ -128,6 +178,9 @@ class MPU9250:
         self._r2 = bytearray(2)
         self._t3 = bytearray(3)
         self._r3 = bytearray(3)
+        self._tc = bytearray(3)                # FIFO_COUNT burst command, never written again
+        self._tc[0] = _FIFO_COUNTH | _READ
+        self._nd = array("i", [0, 0])          # the pitch's atan2 arguments (dmp_quat)
         self._tp = bytearray(1 + PACKET_LEN)   # FIFO burst: address byte + one packet
         self._rp = bytearray(1 + PACKET_LEN)
         self._tp[0] = _FIFO_R_W | _READ
@@ -168,17 +221,6 @@ class MPU9250:
         self._wr(t, self._r2)
         self._cs(1)
         return self._r2[1]
-
-    def _fifo_count(self):
-        t = self._t3
-        t[0] = _FIFO_COUNTH | _READ  # 2-byte burst: reading COUNTH latches both (FS §2)
-        t[1] = 0
-        t[2] = 0
-        self._cs(0)
-        self._wr(t, self._r3)
-        self._cs(1)
-        r = self._r3
-        return ((r[1] & 0x1F) << 8) | r[2]
 
     # --- DMP memory port (init only) -----------------------------------------------------------
     def _mem_addr(self, addr):
@@ -332,7 +374,12 @@ class MPU9250:
             if self._reset_left <= 0:
                 self._fifo_reset_finish()
             return self._no_packet()
-        n = self._fifo_count()
+        # FIFO count (as _fifo_count(), written out: one method call less per poll)
+        r = self._r3
+        self._cs(0)
+        self._wr(self._tc, r)
+        self._cs(1)
+        n = ((r[1] & 0x1F) << 8) | r[2]
         self.fifo_count = n
         plen = PACKET_LEN
         if n > (FIFO_SIZE >> 1):  # FS §6 step 2
@@ -354,11 +401,13 @@ class MPU9250:
         self._cs(0)
         self._wr(self._tp, r)
         self._cs(1)
-        if not self._accept(r):
+        nd = self._nd
+        if not dmp_quat(r, self.mount, self.quat, nd):   # magnitude check, remap (FS §6, §8)
             self.corrupt += 1
             self.flags |= F_CORRUPT
             self._fifo_reset_start()
             return self._no_packet()
+        self.pitch_mdeg = atan2_mdeg(nd[0], nd[1])
         self.packets += 1
         self.age_ms = 0
         self.flags &= ~(_EVENTS | F_STALE)
@@ -370,48 +419,3 @@ class MPU9250:
         if self.age_ms > STALE_MS:
             self.flags |= F_STALE
         return 0
-
-    def _accept(self, r):
-        """Magnitude check (FS §6), mounting remap (FS §8), pitch.  r[1:] is the packet."""
-        # Q30 int32 -> Q14, rounded: the high int16 word plus bit 15 of the low word.  Done on
-        # bytes so no intermediate reaches 2**30 on a 31-bit small-int port.
-        w = ((r[1] << 8) | r[2]) - ((r[1] & 0x80) << 9) + (r[3] >> 7)
-        x = ((r[5] << 8) | r[6]) - ((r[5] & 0x80) << 9) + (r[7] >> 7)
-        y = ((r[9] << 8) | r[10]) - ((r[9] & 0x80) << 9) + (r[11] >> 7)
-        z = ((r[13] << 8) | r[14]) - ((r[13] & 0x80) << 9) + (r[15] >> 7)
-        if w > _Q14_MAX or w < -_Q14_MAX or x > _Q14_MAX or x < -_Q14_MAX:
-            return False
-        if y > _Q14_MAX or y < -_Q14_MAX or z > _Q14_MAX or z < -_Q14_MAX:
-            return False
-        s = w * w + x * x  # each square <= 2.86e8, partial sums checked before they grow
-        if s > QUAT_SUM_MAX:
-            return False
-        s += y * y
-        if s > QUAT_SUM_MAX:
-            return False
-        s += z * z
-        if s < QUAT_SUM_MIN or s > QUAT_SUM_MAX:
-            return False
-        if self.mount == MOUNT_BACK_VERTICAL:
-            # q_body = q_chip (x) m, m = (1, -1, 1, 1) / 2 (FS §8)
-            bw = (w + x - y - z + 1) >> 1
-            bx = (-w + x + y - z + 1) >> 1
-            by = (w - x + y - z + 1) >> 1
-            bz = (w + x + y + z + 1) >> 1
-            w = bw
-            x = bx
-            y = by
-            z = bz
-        q = self.quat
-        q[0] = w
-        q[1] = x
-        q[2] = y
-        q[3] = z
-        # Singularity-free trunk pitch (FS §8): atan2(2(wy - xz), |q|^2 - 2(x^2 + y^2)), Q28.
-        # |wy - xz| <= |q|^2 / 2, so both arguments are <= |q|^2 < 2.9e8 < 2**29.
-        xx = x * x
-        yy = y * y
-        num = (w * y - x * z) << 1
-        den = w * w + xx + yy + z * z - ((xx + yy) << 1)
-        self.pitch_mdeg = atan2_mdeg(num, den)
-        return True

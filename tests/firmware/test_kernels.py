@@ -311,3 +311,51 @@ def test_tpdo2_plain_against_struct_and_viper_equals_plain():
                 vb = array("i", [-5, -5])
                 assert K.tpdo2_mdeg(d, k, pb, vb) == bad
                 assert list(pa) == list(pb) and list(va) == list(vb)
+
+
+def _dmp_packets(n):
+    # 1 + 28 bytes as the FIFO burst leaves them: quaternions across the magnitude window
+    # (inside, on and outside its edges), components near the Q14 limit, and random bytes
+    rng = _Lcg(29)
+    r = bytearray(1 + IMU.PACKET_LEN)
+    for i in range(n):
+        kind = i % 4
+        if kind == 3:
+            for j in range(1, len(r)):
+                r[j] = rng.u16() & 0xFF
+        else:
+            v = [(rng.i32() >> 2) for _ in range(4)]
+            norm = sum(float(c) * c for c in v) ** 0.5 or 1.0
+            # |q| from 0.94 to 1.06: the window is 2**28 +- 2**24 on |q|^2 (~ +-3.1 % on |q|)
+            scale = (0.94 + 0.12 * (rng.u16() / 65535.0)) * 1073741824.0 / norm
+            if kind == 2:
+                v = [16900 << 16, 0, 0, 0] if i & 4 else [0, -(16901 << 16), 0, 0]
+                scale = 1.0
+            for j in range(4):
+                c = int(v[j] * scale)
+                c = max(-0x80000000, min(0x7FFFFFFF, c))
+                struct.pack_into(">i", r, 1 + 4 * j, c)
+            for j in range(17, len(r)):
+                r[j] = rng.u16() & 0xFF
+        yield r
+
+
+def test_dmp_quat_viper_equals_plain():
+    accepted = 0
+    n = 0
+    for r in _dmp_packets(6000):
+        for mount in (IMU.MOUNT_ALIGNED, IMU.MOUNT_BACK_VERTICAL):
+            qa = array("i", [-7, -7, -7, -7])
+            na = array("i", [-7, -7])
+            ok = IMU.dmp_quat_plain(r, mount, qa, na)
+            accepted += ok
+            n += 1
+            if not ok:
+                assert list(qa) == [-7] * 4 and list(na) == [-7, -7]
+            if K.dmp_quat is not None:
+                qb = array("i", [-7, -7, -7, -7])
+                nb = array("i", [-7, -7])
+                assert K.dmp_quat(r, mount, qb, nb) == ok, (bytes(r), mount)
+                assert list(qa) == list(qb) and list(na) == list(nb), (bytes(r), mount)
+    assert 0.2 * n < accepted < 0.9 * n      # both outcomes well covered
+    assert (IMU.dmp_quat is K.dmp_quat) == HAVE_VIPER
