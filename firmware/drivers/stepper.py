@@ -201,6 +201,20 @@ class TMC5130:
         self._pending = _PENDING_NONE
         self._next_read = RAMP_STAT
         self._settle = 0
+        # poll()'s two read datagrams, constant (address byte, zero data): no byte stores
+        self._w_rs = bytearray(5)
+        self._w_rs[0] = RAMP_STAT
+        self._w_ds = bytearray(5)
+        self._w_ds[0] = DRV_STATUS
+        # The last "quiet" reply decoded for each of the two polled registers (good, no stall
+        # or stop event) and .flags as that decode left them.  The same reply again with the
+        # same flags decodes to exactly the same state (_decode is a function of the reply and
+        # the flags there), so poll() skips the decode: a clutch at rest answers the same two
+        # replies for seconds.  Any other datagram (_xfer) forgets both (flags -1).
+        self._q_rs = bytearray(5)
+        self._q_ds = bytearray(5)
+        self._qf_rs = -1
+        self._qf_ds = -1
 
     # ------------------------------------------------------------------ datagram layer
     def _xfer(self, addr_byte, value):
@@ -216,10 +230,15 @@ class TMC5130:
         self._xfer_spi(w, self._r)
         self._cs(1)
         self.transfers = (self.transfers + 1) & 0x3FFFFFFF   # stays a small int (31-bit port)
+        self._qf_rs = -1       # poll()'s quiet-reply shortcut: not across another datagram
+        self._qf_ds = -1
         self._decode(self._pending)
         self._pending = _PENDING_NONE if addr_byte & _WRITE else addr_byte
 
     def _decode(self, answered):
+        """Decode the reply in _r as the answer to `answered`.  Returns 1 for a quiet reply
+        (plausible, not all zero, no stall or stop event): one whose decode depends on nothing
+        but the reply and .flags (poll() may skip decoding it again), else 0."""
         r = self._r
         st = r[0]
         # MISO stuck / chip unpowered (FS §11 "no response"): an all-ones reply (0xFF status
@@ -233,7 +252,7 @@ class TMC5130:
                 self._bad_run += 1
             if self._bad_run >= _NO_RESPONSE_AFTER:
                 self._raise(F_NO_RESPONSE)
-            return
+            return 0
         if not allzero:
             self._bad_run = 0
             self.flags &= ~F_NO_RESPONSE
@@ -245,11 +264,13 @@ class TMC5130:
             f |= F_DRIVER_ERROR
         self.flags = f
         self.flags_seen |= f
+        quiet = 0 if allzero else 1
         if answered == RAMP_STAT:
             rs = (r[3] << 8) | r[4]
             self.ramp_stat = rs
             if rs & RS_EVENT_STOP_SG:
                 self._stall()
+                quiet = 0
         elif answered == DRV_STATUS:
             hi = r[1]
             self.drv_hi = hi
@@ -269,8 +290,11 @@ class TMC5130:
             self.flags = f
             self.flags_seen |= f
             # stallGuard is meaningful only while moving (FS §6: at standstill it is not valid)
-            if (hi & DS_STALLGUARD) and (self.lock_state == LOCKING or self.lock_state == UNLOCKING):
-                self._stall()
+            if hi & DS_STALLGUARD:
+                quiet = 0
+                if self.lock_state == LOCKING or self.lock_state == UNLOCKING:
+                    self._stall()
+        return quiet
 
     def _raise(self, bit):
         self.flags |= bit
@@ -315,9 +339,43 @@ class TMC5130:
             self.move_ms = 0
             self._settle = _SETTLE
             return self.lock_state
+        # the read datagram (as _xfer(nxt, 0), written out), then its reply decoded unless it
+        # is the quiet reply already decoded for that register (see __init__)
         nxt = self._next_read
-        self._next_read = DRV_STATUS if nxt == RAMP_STAT else RAMP_STAT
-        self._xfer(nxt, 0)
+        r = self._r
+        self._cs(0)
+        if nxt == RAMP_STAT:
+            self._next_read = DRV_STATUS
+            self._xfer_spi(self._w_rs, r)
+        else:
+            self._next_read = RAMP_STAT
+            self._xfer_spi(self._w_ds, r)
+        self._cs(1)
+        self.transfers = (self.transfers + 1) & 0x3FFFFFFF
+        answered = self._pending
+        self._pending = nxt
+        if answered == RAMP_STAT:
+            if self.flags == self._qf_rs and r == self._q_rs:
+                self.status = r[0]
+            elif self._decode(answered):
+                self._q_rs[:] = r
+                self._qf_rs = self.flags
+            else:
+                self._qf_rs = -1       # (a bad reply also changes what the other one means)
+                self._qf_ds = -1
+        elif answered == DRV_STATUS:
+            if self.flags == self._qf_ds and r == self._q_ds:
+                self.status = r[0]
+            elif self._decode(answered):
+                self._q_ds[:] = r
+                self._qf_ds = self.flags
+            else:
+                self._qf_rs = -1
+                self._qf_ds = -1
+        else:
+            self._qf_rs = -1
+            self._qf_ds = -1
+            self._decode(answered)
         ls = self.lock_state
         if self.flags & _LOSS_OF_CONTROL:
             # Driver off, shorted or silent: the tang position can no longer be vouched for.
@@ -401,6 +459,8 @@ class TMC5130:
         self._xfer_spi(w, self._r)
         self._cs(1)
         self.transfers = (self.transfers + 1) & 0x3FFFFFFF
+        self._qf_rs = -1
+        self._qf_ds = -1
         self._decode(self._pending)
         self._pending = _PENDING_NONE
 
