@@ -129,6 +129,10 @@ class GaitFSM:
         self._changed_next = 1        # makes the first step() report changed = 1
         self.knee_cmd[0] = 1
         self.knee_cmd[1] = 1
+        # _knees() result cache: knee_cmd stays what it is while t_ms < _kc_until, in the same
+        # state entry (_enter and the knee wait reset it) with the same plan object.
+        self._kc_until = -1
+        self._kc_plan = None
 
     # ---- background API ------------------------------------------------------------------
     def commit_ok(self, new):
@@ -228,6 +232,7 @@ class GaitFSM:
         self.changed = 1
         self.transitions += 1
         self.waiting = 0
+        self._kc_until = -1
         if s == FIRST_STEP or s == SINGLE_STANCE:
             self.steps += 1
         if s == STATIC_SPLIT_STANCE or s == FAULT:
@@ -288,7 +293,9 @@ class GaitFSM:
             self._knees()
             return
 
-        self._tick_time()
+        # (_tick_time(), written out)
+        if self.changed == 0 and self.t_ms < _T_MAX:
+            self.t_ms += 1
 
         if _ACTIVE[s]:
             # Buttons do not abort a trajectory.  While walking a backward press is kept as
@@ -311,7 +318,9 @@ class GaitFSM:
                 if self._guard_ok(nxt, sw):
                     self._enter(nxt, sw)
                 else:
-                    self.waiting = 1
+                    if not self.waiting:
+                        self.waiting = 1
+                        self._kc_until = -1
                     if t - dur >= self.knee_lock_timeout_ms:
                         self._trip(FAULT_KNEE_TIMEOUT)
         else:
@@ -346,17 +355,29 @@ class GaitFSM:
             kc[1] = 1
             return
         t = self.t_ms
+        if t < self._kc_until and self.plan is self._kc_plan:
+            # Nothing the commands depend on has changed since they were computed: the same
+            # state entry, knee wait and plan, and t has not reached the next unlock / lock
+            # time of the schedule.
+            return
         must = _MUST_LOCK[s]
         if self.waiting:
             # A finished trajectory waits for the next state's knees: command them locked
             # even if the plan forgot to (otherwise the wait could only end in a timeout).
             must |= 3
-        # Two roles, unrolled (no range object, no loop state in the tick).
-        self._role_cmd(s * 2, 0, t, must, sw)
-        self._role_cmd(s * 2 + 1, 1, t, must, 1 - sw)
+        # Two roles, unrolled (no range object, no loop state in the tick).  Each returns the
+        # next time its command can change (-1: recompute every tick).
+        a = self._role_cmd(s * 2, 0, t, must, sw)
+        b = self._role_cmd(s * 2 + 1, 1, t, must, 1 - sw)
+        if b < a:
+            a = b
+        self._kc_until = a
+        self._kc_plan = self.plan
 
     def _role_cmd(self, k, r, t, must, leg):
-        # k = s*2 + r indexes the plan's per-(state, role) knee schedule.
+        # k = s*2 + r indexes the plan's per-(state, role) knee schedule.  Returns the first
+        # time > t at which this role's command can change (its next unlock / lock time;
+        # _T_MAX + 1 if none), or -1 while a plan bug is being counted every tick.
         plan = self.plan
         cmd = plan.knee_default[k]
         u = plan.knee_unlock_ms[k]
@@ -369,8 +390,16 @@ class GaitFSM:
             cmd = 0
         elif pl:
             cmd = 1
+        nxt = _T_MAX + 1
+        if u > t:
+            nxt = u
+        if t < lk < nxt:
+            nxt = lk
         if (must >> r) & 1:
-            if cmd == 0 and not self.waiting and self.knee_overrides < _T_MAX:
-                self.knee_overrides += 1
+            if cmd == 0 and not self.waiting:
+                if self.knee_overrides < _T_MAX:
+                    self.knee_overrides += 1
+                nxt = -1
             cmd = 1
         self.knee_cmd[leg] = 1 if cmd else 0
+        return nxt
