@@ -177,6 +177,24 @@ _LOG_FROM_OUT = bytes((
 N_LOG_FROM_OUT = const(4)
 
 
+def gather_log_plain(dst, meas, out, pairs):
+    """dst[pairs[i]] = meas[pairs[i + 1]] (out[pairs[i + 1] & 0x7F] where bit 7 is set) for
+    each byte pair up to the 0xFF that ends pairs: the plain twin of kernels.gather_log."""
+    i = 0
+    while pairs[i] != 0xFF:
+        j = pairs[i + 1]
+        if j & 0x80:
+            dst[pairs[i]] = out[j & 0x7F]
+        else:
+            dst[pairs[i]] = meas[j]
+        i += 2
+
+
+# Both maps as one (out sources with bit 7 set, 0xFF at the end): one kernel call per record
+_LOG_MAP = _LOG_FROM_MEAS + bytes([_LOG_FROM_OUT[i] | (0x80 if i & 1 else 0)
+                                   for i in range(len(_LOG_FROM_OUT))]) + b"\xff"
+
+
 def _check_copies():
     for copy, orig in (
         (_BAT_F_ALARM, BAT.F_ALARM),
@@ -317,7 +335,7 @@ class DriverHw:
         self._pop = link.pop_event if link is not None else None
         self._link_tick = link.tick if link is not None else None
         self._bat_tick = battery.tick if battery is not None else None
-        self._gather = _K.gather or gather_plain
+        self._gather_log = _K.gather_log or gather_log_plain
 
     def attach(self, loop):
         self.loop = loop
@@ -512,11 +530,11 @@ class DriverHw:
         knees = self.knees
         r[_SD_I_KNEE_LOCK_L] = knees[0].lock_state
         r[_SD_I_KNEE_LOCK_R] = knees[1].lock_state
-        # the measurement and output fields: two kernel calls instead of 15 stores
-        self._gather(r, loop.meas, _LOG_FROM_MEAS, N_LOG_FROM_MEAS)
-        self._gather(r, loop.out, _LOG_FROM_OUT, N_LOG_FROM_OUT)
+        # the measurement and output fields: one kernel call instead of 15 stores
+        self._gather_log(r, loop.meas, loop.out, _LOG_MAP)
         r[_SD_I_TICK_US] = self.tick_us
-        r[_SD_I_BUTTONS] = self.link.held if self.link is not None else 0
+        link = self.link
+        r[_SD_I_BUTTONS] = link.held if link is not None else 0
         r[_SD_I_EVENT] = self._last_event
         self._last_event = 0
         r[_SD_I_FAULTS] = loop.sup.faults_word()   # docs/safety.md "Log word"

@@ -281,6 +281,19 @@ def gather(dst: ptr32, src: ptr32, pairs: ptr8, n: int):
         i += 1
 
 @micropython.viper
+def gather_log(dst: ptr32, meas: ptr32, out: ptr32, pairs: ptr8):
+    # firmware/hw.py gather_log_plain: dst[pairs[i]] = meas[pairs[i + 1]], or out[... & 0x7F]
+    # where bit 7 is set, for each byte pair up to the 0xFF that ends pairs
+    i = 0
+    while pairs[i] != 0xFF:
+        j = pairs[i + 1]
+        if j & 0x80:
+            dst[pairs[i]] = out[j & 0x7F]
+        else:
+            dst[pairs[i]] = meas[j]
+        i += 2
+
+@micropython.viper
 def dmp_quat(r: ptr8, mount: int, q: ptr32, nd: ptr32) -> int:
     # firmware/drivers/mpu9250.py dmp_quat_plain step for step: the DMP packet in r[1:] ->
     # Q14 quaternion (magnitude window, mounting remap) into q[0..3] and the pitch's atan2
@@ -435,6 +448,7 @@ spline_sample = None
 pd_torque = None
 gather = None
 tpdo2_mdeg = None
+gather_log = None
 dmp_quat = None
 pack_record = None
 atan2_mdeg = None
@@ -453,6 +467,7 @@ if HAVE_VIPER:
     pd_torque = _ns["pd_torque"]
     gather = _ns["gather"]
     tpdo2_mdeg = _ns["tpdo2_mdeg"]
+    gather_log = _ns["gather_log"]
     dmp_quat = _ns["dmp_quat"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]

@@ -150,6 +150,11 @@ HEADER_FORMAT = "<HBBIIBBBB"   # magic, schema, record size, seq, lost, count, f
 HEADER_SIZE = const(16)
 CRC_OFFSET = const(508)        # CRC-32 (IEEE, binascii.crc32) of bytes 0..507, little-endian
 RECORDS_PER_BLOCK = (CRC_OFFSET - HEADER_SIZE) // RECORD_SIZE  # 6
+# the same two numbers folded into append()'s bytecode (a module global costs a dict lookup)
+_REC_SIZE = const(82)
+_REC_PER_BLOCK = const(6)
+if _REC_SIZE != RECORD_SIZE or _REC_PER_BLOCK != RECORDS_PER_BLOCK:
+    raise ImportError("sdlog: _REC_SIZE / _REC_PER_BLOCK out of date")
 _OFF_SEQ = const(4)
 _OFF_LOST = const(8)
 _OFF_COUNT = const(12)
@@ -450,7 +455,8 @@ class SdLog:
             return 0
         b = self._fill
         base = b * BLOCK_SIZE
-        if self._nrec == 0:
+        n = self._nrec
+        if n == 0:
             if self._state[b] != _ST_FREE:
                 self.lost += 1
                 self.flags |= F_OVERFLOW
@@ -460,9 +466,10 @@ class SdLog:
             if self.lost != self._lost_at_open:
                 self._bflags |= BF_AFTER_LOSS
                 self._lost_at_open = self.lost
-        pack_record(self.ring, base + HEADER_SIZE + self._nrec * RECORD_SIZE, rec)
-        self._nrec += 1
+        pack_record(self.ring, base + HEADER_SIZE + n * _REC_SIZE, rec)
+        n += 1
+        self._nrec = n
         self.records += 1
-        if self._nrec == RECORDS_PER_BLOCK:
+        if n == _REC_PER_BLOCK:
             self._close_block(0)
         return 1

@@ -359,3 +359,24 @@ def test_dmp_quat_viper_equals_plain():
                 assert list(qa) == list(qb) and list(na) == list(nb), (bytes(r), mount)
     assert 0.2 * n < accepted < 0.9 * n      # both outcomes well covered
     assert (IMU.dmp_quat is K.dmp_quat) == HAVE_VIPER
+
+
+def test_gather_log_viper_equals_plain_and_the_two_maps():
+    # the merged log map (hw._LOG_MAP) writes what the two gathers of the meas / out maps write
+    from firmware import hw as HW
+    from firmware.control import loop as L
+
+    rng = _Lcg(5)
+    for trial in range(50):
+        meas = array("i", [rng.i32() >> (trial & 7) for _ in range(L.N_MEAS)])
+        out = array("i", [rng.i32() >> (trial & 7) for _ in range(L.N_OUT)])
+        ref = array("i", [trial] * SD.N_FIELDS)
+        HW.gather_plain(ref, meas, HW._LOG_FROM_MEAS, HW.N_LOG_FROM_MEAS)
+        HW.gather_plain(ref, out, HW._LOG_FROM_OUT, HW.N_LOG_FROM_OUT)
+        a = array("i", [trial] * SD.N_FIELDS)
+        HW.gather_log_plain(a, meas, out, HW._LOG_MAP)
+        assert list(a) == list(ref)
+        if K.gather_log is not None:
+            b = array("i", [trial] * SD.N_FIELDS)
+            K.gather_log(b, meas, out, HW._LOG_MAP)
+            assert list(b) == list(ref)
