@@ -485,6 +485,26 @@ def residue(costs, n=400):
 
 
 # ------------------------------------------------------------------ ticks
+# The qemu port's ticks_us() (ports/qemu/mcu/arm/ticks.c) reads the SysTick ms count, then the
+# SysTick counter: when the 1 ms interrupt falls between the two reads it returns a value
+# exactly 1000 us low.  A tick window opened by such a read looked 1 M instructions dearer (the
+# "1.3 M ticks" of docs/performance.md 10.4).  Each end of the window is therefore read with a
+# neighbour outside the window (t00 before t0, t11 after t1): a t0 below t00 or a t1 more than
+# 500 us below t11 was such a read and is corrected by 1000 us.  The window itself is unchanged.
+GLITCHES = [0]
+
+
+def _glitch_fix(t00, t0, t1, t11):
+    fix = 0
+    if ticks_diff(t0, t00) < 0:
+        fix -= 1000           # t0 read 1000 us low: the window looked 1000 us longer
+        GLITCHES[0] += 1
+    if ticks_diff(t11, t1) > 500:
+        fix += 1000           # t1 read 1000 us low: the window looked 1000 us shorter
+        GLITCHES[0] += 1
+    return fix
+
+
 def time_drivers(costs, repeats):
     """The drivers-stack session `repeats` times in this process.  The session is deterministic
     (same work at tick k in every repeat), so besides the per-repeat percentiles the per-tick
@@ -510,12 +530,14 @@ def time_drivers(costs, repeats):
             s.pre_tick()
             cnt.take(a)
             _lock()
+            t00 = ticks_us()
             t0 = ticks_us()
             loop.tick()
             t1 = ticks_us()
+            t11 = ticks_us()
             _unlock()
             cnt.take(bb)
-            raw.append(ticks_diff(t1, t0))
+            raw.append(ticks_diff(t1, t0) + _glitch_fix(t00, t0, t1, t11))
             if stub is None:
                 stub_l.append(stub_ns(costs, a, bb))
             s.post_tick()
@@ -528,6 +550,8 @@ def time_drivers(costs, repeats):
             stub = stub_l
         sm = _fw_summaries(raw, stub)
         sm["worst_ticks"] = _worst(raw, stub, 16)
+        sm["clock_glitches_corrected"] = GLITCHES[0]
+        GLITCHES[0] = 0
         sm["misc_pystone_us"] = misc_pystone()[0]   # the machine's speed during this repeat
         per_repeat.append(sm)
         if mins is None:
@@ -633,15 +657,18 @@ def time_loopback(repeats):
         while n < MAX_TICKS and not (pilot.done and n >= _min_ticks()):
             hw.pre_tick()
             _lock()
+            t00 = ticks_us()
             t0 = ticks_us()
             loop.tick()
             t1 = ticks_us()
+            t11 = ticks_us()
             _unlock()
-            raw.append(ticks_diff(t1, t0))
+            raw.append(ticks_diff(t1, t0) + _glitch_fix(t00, t0, t1, t11))
             s.visited |= 1 << loop.fsm.state
             n += 1
         visited = s.visited & 0xFFF
-        per_repeat.append({"raw_us": summary(raw)})
+        per_repeat.append({"raw_us": summary(raw), "clock_glitches_corrected": GLITCHES[0]})
+        GLITCHES[0] = 0
         if mins is None:
             mins = raw
         else:
