@@ -343,7 +343,7 @@ class Loop:
         fwd_edge = self._sup_gate(fwd_edge, fsm.state)
 
         # 4. FSM step (button events, trajectory end, knee lock confirmation, faults)
-        fsm.set_knee_feedback(meas[M_KNEE_LOCKED])
+        fsm.knee_locked = meas[M_KNEE_LOCKED] & 3   # (fsm.set_knee_feedback, written out)
         self._fsm_step(fwd_edge, back_edge, fwd_held, fault)
         state = fsm.state
         if state == F.FAULT and fsm.changed:
