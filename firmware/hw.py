@@ -103,6 +103,7 @@ _L_O_KNEE_CMD = const(4)
 _L_O_REF_L = const(2)
 _L_O_REF_R = const(3)
 _L_O_STATE = const(5)
+_L_O_SWING = const(6)
 _L_O_TAU_L = const(0)
 _L_O_TAU_R = const(1)
 _SD_I_BUTTONS = const(22)
@@ -171,10 +172,13 @@ _LOG_FROM_MEAS = bytes((
     _SD_I_DRIVE_VEL_L, _L_M_HIP_VEL_L, _SD_I_DRIVE_VEL_R, _L_M_HIP_VEL_R,
     _SD_I_DRIVE_TORQUE_L, _L_M_DRV_TQ_L, _SD_I_DRIVE_TORQUE_R, _L_M_DRV_TQ_R))
 N_LOG_FROM_MEAS = const(11)
+# (state and swing: the loop stores fsm.state / fsm.swing into out[] every tick, the boot path
+# included, and nothing in the tick changes them after that store)
 _LOG_FROM_OUT = bytes((
     _SD_I_HIP_REF_L, _L_O_REF_L, _SD_I_HIP_REF_R, _L_O_REF_R,
-    _SD_I_TORQUE_CMD_L, _L_O_TAU_L, _SD_I_TORQUE_CMD_R, _L_O_TAU_R))
-N_LOG_FROM_OUT = const(4)
+    _SD_I_TORQUE_CMD_L, _L_O_TAU_L, _SD_I_TORQUE_CMD_R, _L_O_TAU_R,
+    _SD_I_STATE, _L_O_STATE, _SD_I_SWING, _L_O_SWING))
+N_LOG_FROM_OUT = const(6)
 
 
 def gather_log_plain(dst, meas, out, pairs):
@@ -228,6 +232,7 @@ def _check_copies():
         (_L_O_REF_L, L.O_REF_L),
         (_L_O_REF_R, L.O_REF_R),
         (_L_O_STATE, L.O_STATE),
+        (_L_O_SWING, L.O_SWING),
         (_L_O_TAU_L, L.O_TAU_L),
         (_L_O_TAU_R, L.O_TAU_R),
         (_SD_I_BUTTONS, SD.I_BUTTONS),
@@ -522,15 +527,12 @@ class DriverHw:
 
     def log(self, loop):
         r = self.rec
-        fsm = loop.fsm
         r[_SD_I_TICK] = loop.ticks
-        r[_SD_I_TIME_MS] = fsm.t_ms
-        r[_SD_I_STATE] = fsm.state
-        r[_SD_I_SWING] = fsm.swing
+        r[_SD_I_TIME_MS] = loop.fsm.t_ms
         knees = self.knees
         r[_SD_I_KNEE_LOCK_L] = knees[0].lock_state
         r[_SD_I_KNEE_LOCK_R] = knees[1].lock_state
-        # the measurement and output fields: one kernel call instead of 15 stores
+        # the measurement and output fields: one kernel call instead of 17 stores
         self._gather_log(r, loop.meas, loop.out, _LOG_MAP)
         r[_SD_I_TICK_US] = self.tick_us
         link = self.link

@@ -320,6 +320,7 @@ class Loop:
             out[O_TAU_R] = 0
             out[O_KNEE_CMD] = 3          # both knees locked while booting (the safe default)
             out[O_STATE] = fsm.state
+            out[O_SWING] = fsm.swing     # (the log record takes both from out[])
             self._hw_actuate(out)
             self._hw_log(self)
             self.ticks += 1
