@@ -338,7 +338,11 @@ class GaitFSM:
                     self._enter(nxt, sw)
                 else:
                     self.refused += 1
-        self._knees()
+        if self.t_ms >= self._kc_until or self.plan is not self._kc_plan:
+            self._knees()
+        # (else nothing the knee commands depend on has changed since _knees() computed them:
+        # the same state entry, knee wait and plan, and t_ms has not reached the next unlock /
+        # lock time of the schedule)
 
     def _tick_time(self):
         if self.changed == 0 and self.t_ms < _T_MAX:
@@ -355,11 +359,6 @@ class GaitFSM:
             kc[1] = 1
             return
         t = self.t_ms
-        if t < self._kc_until and self.plan is self._kc_plan:
-            # Nothing the commands depend on has changed since they were computed: the same
-            # state entry, knee wait and plan, and t has not reached the next unlock / lock
-            # time of the schedule.
-            return
         must = _MUST_LOCK[s]
         if self.waiting:
             # A finished trajectory waits for the next state's knees: command them locked
