@@ -486,23 +486,58 @@ def residue(costs, n=400):
 
 # ------------------------------------------------------------------ ticks
 # The qemu port's ticks_us() (ports/qemu/mcu/arm/ticks.c) reads the SysTick ms count, then the
-# SysTick counter: when the 1 ms interrupt falls between the two reads it returns a value
-# exactly 1000 us low.  A tick window opened by such a read looked 1 M instructions dearer (the
-# "1.3 M ticks" of docs/performance.md 10.4).  Each end of the window is therefore read with a
-# neighbour outside the window (t00 before t0, t11 after t1): a t0 below t00 or a t1 more than
-# 500 us below t11 was such a read and is corrected by 1000 us.  The window itself is unchanged.
+# SysTick counter, with no check that the 1 ms interrupt did not come in between: a read at the
+# wrap can be ~1000 us off, low or high ("perf_tick.py clock" counts both kinds).  A tick window
+# with such an end looked 1 M instructions dearer (the "1.3 M ticks" of docs/performance.md
+# 10.4).  Each end of the window is therefore checked against two reads next to it, outside the
+# window (a, b before t0; c, d after t1): glitches are 1 ms apart, so of three reads a few us
+# apart at most one is off; when the two neighbours agree and the window's end differs from
+# the nearer one by more than 500 us, the end is corrected by 1000 us.  The window is unchanged.
 GLITCHES = [0]
 
 
-def _glitch_fix(t00, t0, t1, t11):
+def _off(ref, t):
+    """The correction of read t against a good read ref a few us away: 0, +1000 or -1000."""
+    d = ticks_diff(ref, t)
+    if d > 500:
+        GLITCHES[0] += 1
+        return 1000
+    if d < -500:
+        GLITCHES[0] += 1
+        return -1000
+    return 0
+
+
+def _glitch_fix(a, b, t0, t1, c, d):
+    """Correction (us) of the window t1 - t0 read between a, b (before) and c, d (after)."""
     fix = 0
-    if ticks_diff(t0, t00) < 0:
-        fix -= 1000           # t0 read 1000 us low: the window looked 1000 us longer
-        GLITCHES[0] += 1
-    if ticks_diff(t11, t1) > 500:
-        fix += 1000           # t1 read 1000 us low: the window looked 1000 us shorter
-        GLITCHES[0] += 1
+    if -500 <= ticks_diff(b, a) <= 500:
+        fix -= _off(b, t0)
+    if -500 <= ticks_diff(d, c) <= 500:
+        fix += _off(c, t1)
     return fix
+
+
+def clock_check(n=300000):
+    """Consecutive ticks_us() reads: how many step back and how many jump more than 500 us,
+    with the largest step each way (the race above; 0 / 0 on a correct port)."""
+    back = jump = 0
+    lo = hi = 0
+    prev = ticks_us()
+    for _ in range(n):
+        t = ticks_us()
+        d = ticks_diff(t, prev)
+        if d < 0:
+            back += 1
+            if d < lo:
+                lo = d
+        elif d > 500:
+            jump += 1
+            if d > hi:
+                hi = d
+        prev = t
+    return {"reads": n, "steps_back": back, "largest_back_us": lo, "jumps_over_500us": jump,
+            "largest_jump_us": hi}
 
 
 def time_drivers(costs, repeats):
@@ -530,14 +565,16 @@ def time_drivers(costs, repeats):
             s.pre_tick()
             cnt.take(a)
             _lock()
-            t00 = ticks_us()
+            ca = ticks_us()
+            cb = ticks_us()
             t0 = ticks_us()
             loop.tick()
             t1 = ticks_us()
-            t11 = ticks_us()
+            cc = ticks_us()
+            cd = ticks_us()
             _unlock()
             cnt.take(bb)
-            raw.append(ticks_diff(t1, t0) + _glitch_fix(t00, t0, t1, t11))
+            raw.append(ticks_diff(t1, t0) + _glitch_fix(ca, cb, t0, t1, cc, cd))
             if stub is None:
                 stub_l.append(stub_ns(costs, a, bb))
             s.post_tick()
@@ -657,13 +694,15 @@ def time_loopback(repeats):
         while n < MAX_TICKS and not (pilot.done and n >= _min_ticks()):
             hw.pre_tick()
             _lock()
-            t00 = ticks_us()
+            ca = ticks_us()
+            cb = ticks_us()
             t0 = ticks_us()
             loop.tick()
             t1 = ticks_us()
-            t11 = ticks_us()
+            cc = ticks_us()
+            cd = ticks_us()
             _unlock()
-            raw.append(ticks_diff(t1, t0) + _glitch_fix(t00, t0, t1, t11))
+            raw.append(ticks_diff(t1, t0) + _glitch_fix(ca, cb, t0, t1, cc, cd))
             s.visited |= 1 << loop.fsm.state
             n += 1
         visited = s.visited & 0xFFF
@@ -1243,6 +1282,8 @@ def main(argv):
         costs = stub_costs()
         out["stub_costs_ns"] = costs
         out["residue"] = residue(costs)
+    elif mode == "clock":
+        out["clock"] = clock_check()
     elif mode == "calib":
         out["calibration"] = calib()
     else:
