@@ -467,22 +467,37 @@ class DriverHw:
                 flags |= _SV_SF_DRIVE_FAULT_L << leg
         # --- knee clutches: every tick while one moves (its lock state machine counts move
         # time in polls), at rest once per frame in its own slot; the lock state every tick ---
+        # (the two legs written out: no loop, the per-leg bits folded into constants)
+        knees = self.knees
         locked = 0
-        for leg in range(2):
-            k = self.knees[leg]
+        k = knees[0]
+        st = k.lock_state
+        if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == SLOT_CLUTCH_L:
+            k.poll()
             st = k.lock_state
-            if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == SLOT_CLUTCH_L + leg * _HALF_FRAME:
-                k.poll()
-                st = k.lock_state
-            if st == _STP_LOCKED:
-                locked |= 1 << leg
-            elif st == _STP_LOCK_FAULT:
-                flags |= _SV_SF_KNEE_LOCK_L << leg
-            kf = k.flags
-            if kf & _STP_DRV:
-                flags |= _SV_SF_KNEE_DRV_L << leg
-            if kf & _STP_F_OTPW:
-                flags |= _SV_SF_KNEE_WARN
+        if st == _STP_LOCKED:
+            locked = 1
+        elif st == _STP_LOCK_FAULT:
+            flags |= _SV_SF_KNEE_LOCK_L
+        kf = k.flags
+        if kf & _STP_DRV:
+            flags |= _SV_SF_KNEE_DRV_L
+        if kf & _STP_F_OTPW:
+            flags |= _SV_SF_KNEE_WARN
+        k = knees[1]
+        st = k.lock_state
+        if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == SLOT_CLUTCH_R:
+            k.poll()
+            st = k.lock_state
+        if st == _STP_LOCKED:
+            locked |= 2
+        elif st == _STP_LOCK_FAULT:
+            flags |= _SV_SF_KNEE_LOCK_L << 1
+        kf = k.flags
+        if kf & _STP_DRV:
+            flags |= _SV_SF_KNEE_DRV_L << 1
+        if kf & _STP_F_OTPW:
+            flags |= _SV_SF_KNEE_WARN
         meas[_L_M_KNEE_LOCKED] = locked
         meas[_L_M_TICK_US] = self.deadline_tick_us
         self.sensor_flags = flags
