@@ -20,6 +20,9 @@
 #   calib       misc_pystone: a fixed integer / attribute / call / array workload, for rescaling.
 #   kernels     each viper kernel against its plain twin on this runtime: [cases, mismatches]
 #               (the emulated boards' bit-for-bit check; test_kernels.py does it under pytest).
+#   residue     the cost model's error per driver call (IMU poll, resting clutch poll, encoder
+#               read): the model's firmware share against the same calls on a null bus.
+#   clock       consecutive ticks_us() reads: steps back and jumps (the qemu port's SysTick race).
 #
 # A last argument "plain" runs with the viper kernels switched off (firmware/kernels.py): the
 # plain twins only, as on the WebAssembly port, so the kernels' gain is measured in one run.
