@@ -439,3 +439,80 @@ def test_homing_allocation_free():
     finally:
         heap_unlock()
     assert drv.homed and drv.homings == 1 and drv.lock_state == S.UNLOCKED
+
+
+class _ScriptedSpi:
+    """write_readinto answers from a reply pool chosen by an LCG (both drivers see the same)."""
+
+    POOL = (
+        b"\x28\x00\x00\x06\x00", b"\x28\x80\x0a\x00\x00", b"\x28\x00\x00\x06\x00",
+        b"\x28\x80\x0a\x00\x00", b"\x08\x00\x00\x04\x00", b"\x28\x84\x0a\x01\x23",
+        b"\x2a\x80\x0a\x00\x00", b"\x29\x00\x00\x06\x00", b"\x28\x00\x00\x06\x40",
+        b"\x28\x81\x0a\x00\x10", b"\xff\xff\xff\xff\xff", b"\x00\x00\x00\x00\x00",
+        b"\x28\x82\x0a\x00\x00", b"\x20\x00\x00\x02\x00", b"\x28\x90\x0a\x00\x00",
+    )
+
+    def __init__(self, seed):
+        self.s = seed
+
+    def write_readinto(self, w, r):
+        self.s = (self.s * 1103515245 + 12345) & 0x7FFFFFFF
+        k = (self.s >> 16) % 40
+        src = self.POOL[k] if k < len(self.POOL) else self.POOL[k & 3]   # mostly quiet
+        for i in range(5):
+            r[i] = src[i]
+
+
+class _Pin:
+    def value(self, v=None):
+        return 1
+
+
+_STATE = ("lock_state", "flags", "flags_seen", "status", "ramp_stat", "drv_hi", "cs_actual",
+          "sg_result", "_bad_run", "bad_replies", "stalls", "timeouts", "lock_faults", "homed",
+          "_home_phase", "move_ms", "last_move_ms", "transfers", "_pending", "_next_read",
+          "homings")
+
+
+def test_quiet_reply_shortcut_changes_nothing():
+    # poll()'s shortcut (a quiet reply seen again with the same flags is not decoded again)
+    # against a twin that decodes every reply, on the same reply stream with lock / unlock /
+    # clear_seen / write_reg in between
+    a = S.TMC5130(_ScriptedSpi(99), _Pin())
+    b = S.TMC5130(_ScriptedSpi(99), _Pin())
+    for d in (a, b):
+        d.init(True)
+    calls = [0, 0]
+    da = a._decode
+    db = b._decode
+
+    def count_a(x):
+        calls[0] += 1
+        return da(x)
+
+    def count_b(x):
+        calls[1] += 1
+        return db(x)
+
+    a._decode = count_a
+    b._decode = count_b
+    rng = 12345
+    for i in range(20000):
+        rng = (rng * 1103515245 + 12345) & 0x7FFFFFFF
+        act = (rng >> 16) % 97
+        for d in (a, b):
+            if act == 0:
+                d.lock()
+            elif act == 1:
+                d.unlock()
+            elif act == 2:
+                d.clear_seen()
+            elif act == 3:
+                d.write_reg(S.XACTUAL, 0)
+        b._qf_rs = -1                  # the twin decodes every reply
+        b._qf_ds = -1
+        a.poll()
+        b.poll()
+        for name in _STATE:
+            assert getattr(a, name) == getattr(b, name), (i, name)
+    assert calls[0] < calls[1] - 2000, calls       # the shortcut was taken often
