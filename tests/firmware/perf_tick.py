@@ -1251,6 +1251,25 @@ def kernels_equal():
                     or list(na) != list(nb)):
                 bad += 1
     out["dmp_quat"] = [n, bad]
+    from firmware import hw as HW
+    from firmware.control import loop as L
+    meas = array("i", [0] * L.N_MEAS)
+    outv = array("i", [0] * L.N_OUT)
+    ra = array("i", [0] * 26)
+    rb = array("i", [0] * 26)
+    bad = 0
+    for i in range(500):
+        for j in range(L.N_MEAS):
+            seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
+            meas[j] = (seed >> 2) - (1 << 26)
+        for j in range(L.N_OUT):
+            seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
+            outv[j] = (seed >> 2) - (1 << 26)
+        HW.gather_log_plain(ra, meas, outv, HW._LOG_MAP)
+        K.gather_log(rb, meas, outv, HW._LOG_MAP)
+        if list(ra) != list(rb):
+            bad += 1
+    out["gather_log"] = [500, bad]
     return out
 
 
