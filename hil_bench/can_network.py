@@ -112,6 +112,7 @@ class CanRecorder:
         self.logger = can.Logger(self.path)
         self.count = 0
         self._pending = []
+        self._asc_line = None
 
     def __call__(self, t, can_id, data, sender):
         self._pending.append((t, can_id, data))
@@ -131,14 +132,43 @@ class CanRecorder:
         n = min(max_frames, len(pending))
         if n <= 0:
             return 0
+        i = 0
+        asc = self._asc_writer()
+        if asc is not None:
+            # python-can's ASCWriter line for a classic 11-bit data frame, written out: the
+            # Message object, the channel regex and two str.format calls per frame were ~13 %
+            # of a bench run (issue 13).  tests/host/test_can_recorder.py checks the file is
+            # the one python-can writes frame by frame.
+            started, line, out = asc.started, self._asc_line, asc.file.write
+            while i < n:
+                t, can_id, data = pending[i]
+                if t >= started:
+                    t -= started
+                out(line % (t, can_id, len(data), data.hex(" ").upper()))
+                i += 1
         message, channel = self._can.Message, self.network.name
         write = self.logger.on_message_received
-        for i in range(n):
+        while i < n:
             t, can_id, data = pending[i]
             write(message(timestamp=t, arbitration_id=can_id, is_extended_id=False, data=data,
                           dlc=len(data), channel=channel))
+            i += 1
         del pending[:n]
         return n
+
+    def _asc_writer(self):
+        """The logger when the fast path of drain() writes what it would (an .asc file whose
+        header is out: python-can writes that with the first frame), else None."""
+        w = self.logger
+        if type(w) is not self._can.ASCWriter or not w.header_written:
+            return None
+        if self._asc_line is None:
+            ch = self._can.util.channel2int(self.network.name)
+            ch = w.channel if ch is None else ch + 1
+            # ASCWriter: FORMAT_EVENT "{timestamp: 9.6f} {message}\n" around FORMAT_MESSAGE
+            # "{channel}  {id:<15} {dir:<4} {dtype} {data}", id "%X", dir "Rx", dtype "d %x"
+            self._asc_line = "%% 9.6f %s  %%-15X Rx   d %%x %%s\n" % ch
+        return w
 
     def close(self):
         if self in self.network.listeners:
