@@ -18,7 +18,11 @@ Device twins plug in behind them:
 Twin time: every object has a ``clock`` (a scheduler.TwinClock, set by the bench).  Time spent
 inside a bus call that reaches twin code is added to it, so the scheduler can subtract it from
 the firmware's tick time.  A bus call made while the clock already runs (a chip-select edge
-inside an SPI call, frames delivered inside a CAN send) is not timed again.
+inside an SPI call, frames delivered inside a CAN send) is not timed again.  Only the calls that
+run twin code are timed: SPI transfers, chip-select edges, CAN sends (and I2C transfers).  The
+look-alikes' own FIFO and mailbox bookkeeping (UART any/read/readinto/write, CAN any/recv/state,
+like Pin levels) stands for the board's peripheral driver, costs less than timing it would, and
+counts as the firmware's time (issue 13: 15 of the 28 timed calls per tick were these).
 """
 
 from collections import deque
@@ -192,11 +196,9 @@ class UART:
         self.rx_bytes = 0
         self.clock = _NO_CLOCK
 
-    @_peripheral
     def any(self):
         return len(self.rx)
 
-    @_peripheral
     def read(self, n=-1):
         if not self.rx:
             return None
@@ -207,7 +209,6 @@ class UART:
         self.rx_bytes += n
         return out
 
-    @_peripheral
     def readinto(self, buf, nbytes=None):
         n = len(buf) if nbytes is None else min(nbytes, len(buf))
         n = min(n, len(self.rx))
@@ -218,7 +219,6 @@ class UART:
         self.rx_bytes += n
         return n
 
-    @_peripheral
     def write(self, buf):
         data = bytes(buf)
         self.tx_bytes += len(data)
@@ -273,11 +273,9 @@ class CanAdapter:
             return
         self.rxq.append((can_id, bytes(data)))
 
-    @_peripheral
     def any(self, fifo=0):
         return len(self.rxq)
 
-    @_peripheral
     def recv(self, fifo=0, list=None, timeout=0):
         if not self.rxq:
             raise OSError(110, "timeout")
@@ -296,7 +294,6 @@ class CanAdapter:
         list[3] = memoryview(base)[:n]
         return list
 
-    @_peripheral
     def state(self):
         return self.BUS_OFF if self.bus_off else self.ERROR_ACTIVE
 

@@ -103,6 +103,10 @@ TPDO1 = struct.Struct("<Hhb")    # statusword u16, torque_actual i16 (permille),
 TPDO2 = struct.Struct("<ii")     # position_actual i32 (inc), velocity_actual i32 (inc/s)
 
 
+def _wrap_i32(x):
+    return (int(round(x)) + 2 ** 31) % 2 ** 32 - 2 ** 31
+
+
 class _Entry:
     __slots__ = ("kind", "access", "value", "default")
 
@@ -212,6 +216,30 @@ class Cia402Drive:
     def _get(self, index, sub=0):
         return self.od[(index, sub)].value
 
+    def _hot_refs(self):
+        """The entries the per-tick paths (advance, SYNC, RPDO, demand_nm) read, held directly:
+        a tuple key and a dict lookup per read were ~5 % of a bench run (issue 13).  The entry
+        objects live as long as the dictionary, which only power_on() replaces; the paths check
+        that and rebuild these if it was replaced some other way."""
+        od = self.od
+        self._refs_od = od
+        self._pdo_refs = {comm: (od[(comm, 1)], od[(mapping, 0)],
+                                 tuple(od[(mapping, s)] for s in range(1, len(layout) + 1)))
+                          for comm, mapping, layout in ((0x1400, 0x1600, RPDO1_MAP),
+                                                        (0x1800, 0x1A00, TPDO1_MAP),
+                                                        (0x1801, 0x1A01, TPDO2_MAP))}
+        self._tpdo_ttype = (od[(0x1800, 2)], od[(0x1801, 2)])
+        self._o1400_5, self._o1016_1 = od[(0x1400, 5)], od[(0x1016, 1)]
+        self._o605a, self._o1017 = od[(0x605A, 0)], od[(0x1017, 0)]
+        self._o6061, self._o6072 = od[(0x6061, 0)], od[(0x6072, 0)]
+        self._o6071, self._o60b2 = od[(0x6071, 0)], od[(0x60B2, 0)]
+        self._o6041, self._o6077 = od[(0x6041, 0)], od[(0x6077, 0)]
+        self._o6064, self._o606c = od[(0x6064, 0)], od[(0x606C, 0)]
+
+    def _refs(self):
+        if self._refs_od is not self.od:
+            self._hot_refs()
+
     def _reset_comm_objects(self):
         for (index, sub), e in self.od.items():
             if 0x1000 <= index < 0x2000:
@@ -220,6 +248,7 @@ class Cia402Drive:
     # ------------------------------------------------------------------ life cycle
     def power_on(self):
         self.od = self._build_od()
+        self._hot_refs()
         self.state = SWITCH_ON_DISABLED          # transitions 0 and 1 are automatic (FS §6)
         self._boot()
 
@@ -251,11 +280,12 @@ class Cia402Drive:
         """Output torque the drive is asked to produce now (before the current-loop lag)."""
         if self.state == QUICK_STOP_ACTIVE:
             return self._hold_nm()
+        self._refs()
         if not (self.nmt == OPERATIONAL and self.state == OPERATION_ENABLED
-                and self._get(0x6061) == 10):
+                and self._o6061.value == 10):
             return 0.0
-        lim = self._get(0x6072)
-        p = max(-lim, min(lim, self._get(0x6071) + self._get(0x60B2)))
+        lim = self._o6072.value
+        p = max(-lim, min(lim, self._o6071.value + self._o60b2.value))
         nm = p / 1000.0 * self.rated_torque_mNm / 1000.0 * self.gear
         return max(-self.peak_output_nm, min(self.peak_output_nm, nm))
 
@@ -327,14 +357,15 @@ class Cia402Drive:
         a = 1.0 - math.exp(-dt_s / self.tau_current_s) if self.tau_current_s > 0 else 1.0
         self._applied_nm += (self.demand_nm() - self._applied_nm) * a
         # RPDO deadline monitoring (1400h:5 event timer, ms)
+        self._refs()
         if self.nmt == OPERATIONAL and self.state == OPERATION_ENABLED:
             self._rpdo_age_s += dt_s
-            et = self._get(0x1400, 5)
+            et = self._o1400_5.value
             if et and self._rpdo_age_s * 1000.0 > et and not self._rpdo_lost:
                 self._rpdo_lost = True               # once, until the next RPDO
                 self._connection_lost(0x8250)
         # heartbeat consumer (1016h:1): armed by the first heartbeat from the watched node
-        hb = self._get(0x1016, 1)
+        hb = self._o1016_1.value
         if hb & 0xFFFF and self._hb_consumer_seen and not self._hb_consumer_lost \
                 and self.nmt in (PRE_OPERATIONAL, OPERATIONAL):
             self._hb_consumer_age_s += dt_s
@@ -342,11 +373,11 @@ class Cia402Drive:
                 self._hb_consumer_lost = True
                 self._connection_lost(0x8130)
         # quick stop with 605Ah 1..4: once stopped, Switch on disabled (FS §6 transition 12)
-        if self.state == QUICK_STOP_ACTIVE and 1 <= self._get(0x605A) <= 4 \
+        if self.state == QUICK_STOP_ACTIVE and 1 <= self._o605a.value <= 4 \
                 and abs(self.vel_deg_s) < self.standstill_deg_s:
             self.state = SWITCH_ON_DISABLED
         # heartbeat producer (1017h, ms)
-        period = self._get(0x1017)
+        period = self._o1017.value
         if period and self.heartbeat_enabled and self.nmt != BOOTUP:
             self._hb_t += dt_s
             if self._hb_t * 1000.0 >= period - 1e-9:
@@ -399,11 +430,13 @@ class Cia402Drive:
             self._boot()
 
     def _pdo_valid(self, comm, mapping, layout):
-        od = self.od
-        if od[(comm, 1)].value & 0x80000000 or od[(mapping, 0)].value != len(layout):
+        # comm 14xxh/18xxh sub 1 valid, mapping 16xxh/1Axxh = layout (entries from _hot_refs)
+        self._refs()
+        c1, m0, subs = self._pdo_refs[comm]
+        if c1.value & 0x80000000 or m0.value != len(layout):
             return False
-        for s, entry in enumerate(layout, 1):
-            if od[(mapping, s)].value != entry:
+        for e, entry in zip(subs, layout):
+            if e.value != entry:
                 return False
         return True
 
@@ -420,7 +453,7 @@ class Cia402Drive:
                                            (0x1801, 0x1A01, TPDO2_MAP, 0x280)):
             if not self._pdo_valid(comm, mapping, layout):
                 continue
-            ttype = self._get(comm, 2)
+            ttype = self._tpdo_ttype[fid == 0x280].value
             if not 1 <= ttype <= 0xF0 or self._sync_n % ttype:
                 continue
             if self._drop > 0:
@@ -431,22 +464,22 @@ class Cia402Drive:
                 self.tpdos_dropped += 1
                 continue
             if fid == 0x180:
-                data = TPDO1.pack(self._get(0x6041), self._get(0x6077), self._get(0x6061))
+                data = TPDO1.pack(self._o6041.value, self._o6077.value, self._o6061.value)
             else:
-                data = TPDO2.pack(self._get(0x6064), self._get(0x606C))
+                data = TPDO2.pack(self._o6064.value, self._o606c.value)
             self.network.transmit(fid + self.node_id, data, self)
             self.tpdos_sent += 1
 
     def _update_objects(self):
+        self._refs()
         sw = STATUSWORD[self.state]
-        if self.state == OPERATION_ENABLED and self._get(0x6061) == 10:
+        if self.state == OPERATION_ENABLED and self._o6061.value == 10:
             sw |= SW_TARGET_TORQUE_USED
-        self.od[(0x6041, 0)].value = sw
+        self._o6041.value = sw
         per_mille = self._applied_nm * 1e6 / (self.gear * self.rated_torque_mNm)
-        self.od[(0x6077, 0)].value = int(round(max(-32768, min(32767, per_mille))))
-        wrap = lambda x: (int(round(x)) + 2 ** 31) % 2 ** 32 - 2 ** 31
-        self.od[(0x6064, 0)].value = wrap(self.angle_deg / 360.0 * self.pos_per_rev)
-        self.od[(0x606C, 0)].value = wrap(self.vel_deg_s / 360.0 * self.pos_per_rev)
+        self._o6077.value = int(round(max(-32768, min(32767, per_mille))))
+        self._o6064.value = _wrap_i32(self.angle_deg / 360.0 * self.pos_per_rev)
+        self._o606c.value = _wrap_i32(self.vel_deg_s / 360.0 * self.pos_per_rev)
 
     # ------------------------------------------------------------------ CiA 402 (FS §6)
     def _controlword(self, cw):

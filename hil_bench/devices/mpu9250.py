@@ -60,6 +60,21 @@ _MOUNTS = {
 
 
 def _matmul(a, b):
+    # written out (issue 13: the generator version was ~3 % of a bench run); `0 + p0 + p1 + p2`
+    # is the order and arithmetic of sum(p0, p1, p2) on CPython <= 3.11 (left to right from int
+    # 0); tests/host/test_mpu9250_twin.py checks it against sum() on edge values
+    (a0, a1, a2), (a3, a4, a5), (a6, a7, a8) = a
+    (b0, b1, b2), (b3, b4, b5), (b6, b7, b8) = b
+    return ((0 + a0 * b0 + a1 * b3 + a2 * b6, 0 + a0 * b1 + a1 * b4 + a2 * b7,
+             0 + a0 * b2 + a1 * b5 + a2 * b8),
+            (0 + a3 * b0 + a4 * b3 + a5 * b6, 0 + a3 * b1 + a4 * b4 + a5 * b7,
+             0 + a3 * b2 + a4 * b5 + a5 * b8),
+            (0 + a6 * b0 + a7 * b3 + a8 * b6, 0 + a6 * b1 + a7 * b4 + a8 * b7,
+             0 + a6 * b2 + a7 * b5 + a8 * b8))
+
+
+def _matmul_sum(a, b):
+    """The reference _matmul is checked against."""
     return tuple(tuple(sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)) for i in range(3))
 
 

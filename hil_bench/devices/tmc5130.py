@@ -292,8 +292,13 @@ class TMC5130Twin:
         n = max(1, int(round(dt_s / self.substep_s)))
         h = dt_s / n
         ramp = self._ramp()
+        # the driver's enable and sg_stop only change over SPI or at the start of advance():
+        # read once for the substeps (bench speed, issue 13)
+        enabled = self.driver_enabled
+        sg_stop = self.regs.get(SW_MODE, 0) & (1 << 10)
+        substep = self._substep
         for _ in range(n):
-            self._substep(h, ramp)
+            substep(h, ramp, enabled, sg_stop)
         self.time_s += dt_s
 
     def _ramp(self):
@@ -313,7 +318,7 @@ class TMC5130Twin:
             return hi + max(0.0, (v1 * v1 - vstop * vstop) / (2 * d1))
         return max(0.0, (s * s - vstop * vstop) / (2 * d1))
 
-    def _substep(self, h, ramp):
+    def _substep(self, h, ramp, enabled, sg_stop):
         mode = ramp[0]
         x0 = self.x
         self.stallguard = False
@@ -328,15 +333,15 @@ class TMC5130Twin:
             self.still_s = 0.0
             t = self.tang_usteps + moved
             blocked = self.stall or t < self.stop_pos or t > self.far_stop_pos
-            if blocked and self.driver_enabled:
+            if blocked and enabled:
                 self.stallguard = True
-                if self.regs.get(SW_MODE, 0) & (1 << 10):        # sg_stop
+                if sg_stop:
                     self.x = x0
                     self.v = 0.0
                     self.sg_stopped = True
                     self.ramp_latched |= RS_EVENT_STOP_SG
                 moved = 0.0
-            elif self.driver_enabled:
+            elif enabled:
                 self.tang_usteps += moved
         else:
             self.still_s += h

@@ -3,12 +3,16 @@
 import hashlib
 import math
 import random
+import struct
+import sys
 
 import numpy as np
+import pytest
 
 from hypothesis import given, settings, strategies as st
 
 from hil_bench.buses import SPI, Pin
+from hil_bench.devices import mpu9250 as TW
 from hil_bench.devices.mpu9250 import MPU9250Twin, euler_zyx_matrix
 from firmware.drivers import mpu9250 as M
 
@@ -231,3 +235,23 @@ def test_pitch_property_against_float_reference(pitch, roll, yaw):
     ref = sagittal_pitch_deg(pitch, roll, yaw)
     err = (imu.pitch_mdeg / 1000.0 - ref + 180) % 360 - 180
     assert abs(err) < 0.02
+
+
+@pytest.mark.skipif(sys.version_info >= (3, 12), reason="sum() of floats is compensated from 3.12")
+def test_matmul_written_out_is_sums_arithmetic():
+    """The written-out _matmul (issue 13, bench speed) gives sum()'s floats bit for bit: rotation
+    matrices as the twin builds them (ints 0/1 and floats), signed zeros, random values."""
+    rng = random.Random(13)
+    mats = [TW._MOUNTS["aligned"], TW._MOUNTS["back_vertical"],
+            ((-0.0, 0, 1), (0.0, -0.0, -1), (1, 0, -0.0))]
+    for _ in range(300):
+        mats.append(TW.euler_zyx_matrix(rng.uniform(-180, 180), rng.uniform(-180, 180),
+                                       rng.uniform(-180, 180)))
+        mats.append(tuple(tuple(rng.choice((0, 1, -1, 0.0, -0.0, rng.uniform(-1e3, 1e3),
+                                            rng.uniform(-1, 1) * 1e-300)) for _ in range(3))
+                          for _ in range(3)))
+    for a in mats:
+        for b in rng.sample(mats, 20):
+            got, ref = TW._matmul(a, b), TW._matmul_sum(a, b)
+            assert [[(type(x), struct.pack("<d", x)) for x in r] for r in got] == \
+                   [[(type(x), struct.pack("<d", x)) for x in r] for r in ref]
