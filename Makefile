@@ -11,7 +11,7 @@ NODE ?= node
 MPY_WASM := $(NODE) tools/mpy_wasm.mjs
 ARGS ?=
 
-.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench campaign walk-campaign \
+.PHONY: setup run test test-host test-mpy mpy-compile alloc-check bench bench-rtf campaign walk-campaign \
 	push-campaign fuzz gait-optimize gait-reproduce clean mcu-setup mcu-bench
 
 setup: $(VENV)/.stamp $(WASM_DIR)/.stamp
@@ -55,6 +55,12 @@ alloc-check: setup
 
 bench: setup
 	$(PY) -m hil_bench.perf
+
+# The bench's own speed (docs/performance.md §5.1): bench_realtime_factor of the default scenario
+# and its CPU time split firmware / twins / world (a sampling profiler), ARGS as for
+# `python -m hil_bench.rtf` (e.g. ARGS="--seed 1 --json rtf.json")
+bench-rtf: setup
+	$(PY) -m hil_bench.rtf $(ARGS)
 
 # The emulated Cortex-M (docs/performance.md §9): Debian's qemu-system-arm + arm-none-eabi-gcc
 # (apt-get when root), the pinned MicroPython source (MICROPY_SRC=DIR, else the vendored

@@ -139,13 +139,11 @@ class CanRecorder:
             # Message object, the channel regex and two str.format calls per frame were ~13 %
             # of a bench run (issue 13).  tests/host/test_can_recorder.py checks the file is
             # the one python-can writes frame by frame.
-            started, line, out = asc.started, self._asc_line, asc.file.write
-            while i < n:
-                t, can_id, data = pending[i]
-                if t >= started:
-                    t -= started
-                out(line % (t, can_id, len(data), data.hex(" ").upper()))
-                i += 1
+            started, line = asc.started, self._asc_line
+            asc.file.write("".join([line % (t - started if t >= started else t, can_id,
+                                            len(data), data.hex(" ").upper())
+                                    for t, can_id, data in pending[:n]]))
+            i = n
         message, channel = self._can.Message, self.network.name
         write = self.logger.on_message_received
         while i < n:

@@ -58,6 +58,8 @@ def _part(code):
         return None
     rel = f[len(_HB):]
     base = os.path.basename(rel)
+    if base == "rtf.py":
+        return None      # this module's wrappers (mj_step): their time is their caller's
     if (base, code.co_name) in _TIMING:
         return "twin_timing"
     if rel.startswith("devices" + os.sep) or base == "buses.py":
@@ -108,7 +110,7 @@ class Sampler:
 
 
 def measure(scenario=DEFAULT_SCENARIO, seed=None, plant=None, can_log=True, sample_us=500,
-            top=8, out=None):
+            top=8, out=None, mujoco_timing=True):
     from hil_bench import scenario as S, run as R
     from hil_bench import scheduler as SCH
 
@@ -130,12 +132,35 @@ def measure(scenario=DEFAULT_SCENARIO, seed=None, plant=None, can_log=True, samp
             cpu["s"] = cpu.get("s", 0.0) + time.process_time() - c0
 
     SCH.Scheduler.run = timed_run
+    # MuJoCo's own CPU time (the world's floor: the physics is not ours to make cheaper without
+    # changing results): mj_step wrapped with the thread's CPU clock, 2 system calls per step
+    mj = {"ns": 0, "calls": 0}
+    mujoco = orig_step = None
+    if mujoco_timing:
+        try:
+            import mujoco
+        except ImportError:
+            mujoco = None
+    if mujoco is not None:
+        orig_step = mujoco.mj_step
+        cpu_ns = time.thread_time_ns
+
+        def mj_step(*a, **k):
+            t0 = cpu_ns()
+            try:
+                return orig_step(*a, **k)
+            finally:
+                mj["ns"] += cpu_ns() - t0
+                mj["calls"] += 1
+        mujoco.mj_step = mj_step
     try:
         with tempfile.TemporaryDirectory() as tmp:
             rep = R.run(sc, plant=plant, seed=seed, out=out or tmp, can_log=can_log, quiet=True,
                         plots=False)
     finally:
         SCH.Scheduler.run = orig_run
+        if orig_step is not None:
+            mujoco.mj_step = orig_step
     sim_s = rep["sim_s"]
     res = {
         "scenario": os.path.relpath(scenario, ROOT), "seed": rep.get("seed"),
@@ -147,6 +172,8 @@ def measure(scenario=DEFAULT_SCENARIO, seed=None, plant=None, can_log=True, samp
         "time_split_s": rep["time_split_s"],
         "firmware_tick_us": rep["deadline"]["firmware_us"],
     }
+    if mj["calls"]:
+        res["mujoco_us_per_tick"] = round(mj["ns"] / 1000.0 / rep["ticks"], 1)
     if sampler is not None and sampler.n:
         n = sampler.n
         per_tick = res["cpu_us_per_tick"] or 0.0
@@ -159,6 +186,11 @@ def measure(scenario=DEFAULT_SCENARIO, seed=None, plant=None, can_log=True, samp
             if len(lst) < top:
                 lst.append([fn, round(c / n, 4)])
         res["hottest"] = hot
+        # what no tuning of the simulation removes: the firmware (unchanged by rule) and the
+        # MuJoCo step; the factor if everything else cost nothing
+        floor = res["us_per_tick"]["firmware"] + res.get("mujoco_us_per_tick", 0.0)
+        res["floor_us_per_tick"] = round(floor, 1)
+        res["cpu_realtime_factor_ceiling"] = round(1000.0 / floor, 1) if floor else None
     return res
 
 
@@ -170,6 +202,11 @@ def text(res):
         "%.0f us per tick)" % (res["bench_realtime_factor"], res["wall_s"],
                                res["cpu_realtime_factor"] or 0, res["cpu_s"],
                                res["cpu_us_per_tick"] or 0)]
+    if "mujoco_us_per_tick" in res:
+        lines.append("MuJoCo mj_step: %.1f us CPU per tick (inside world)" % res["mujoco_us_per_tick"])
+    if "floor_us_per_tick" in res:
+        lines.append("floor (firmware + MuJoCo): %.1f us per tick -> cpu_realtime_factor at most "
+                     "%.1f" % (res["floor_us_per_tick"], res["cpu_realtime_factor_ceiling"] or 0))
     if "share" in res:
         lines.append("%-12s %7s %10s   (CPU-time samples: %d)" % ("part", "share", "us/tick",
                                                                  res["samples"]))
@@ -191,11 +228,13 @@ def main(argv=None):
     ap.add_argument("--sample-us", type=int, default=500,
                     help="CPU time between profiler samples (default 500 us)")
     ap.add_argument("--no-sample", action="store_true", help="no profiler: the factors only")
+    ap.add_argument("--no-mujoco-timing", dest="mujoco_timing", action="store_false",
+                    help="do not time MuJoCo's mj_step apart")
     ap.add_argument("--top", type=int, default=8, help="hottest functions listed per part")
     ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
     a = ap.parse_args(argv)
     res = measure(a.scenario, a.seed, a.plant, a.can_log, 0 if a.no_sample else a.sample_us,
-                  a.top)
+                  a.top, mujoco_timing=a.mujoco_timing)
     print(text(res))
     if a.json:
         with open(a.json, "w") as f:

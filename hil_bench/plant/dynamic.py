@@ -242,6 +242,9 @@ class DynamicPlant:
         self.timestep = float(timestep)
         self.xml = _mm.floating_mjcf(self.anthro, timestep=self.timestep, **model_kw)
         self.model, self.data = _mm.load(self.xml)
+        # the state arrays, held: MjData's buffers live as long as `data`, and the twins read
+        # the joints ~15 times per tick through the accessors below (bench speed, issue 13)
+        self._qpos, self._qvel = self.data.qpos, self.data.qvel
         m = self.model
         self.pilot = pilot if pilot is not None else PilotModel(
             self.anthro.body_weight_n, self.anthro.standing_hip_height_m)
@@ -456,22 +459,22 @@ class DynamicPlant:
         return self.data.time
 
     def hip_angle_deg(self, leg):
-        return math.degrees(self.data.qpos[self._q_hip[leg]])
+        return math.degrees(self._qpos[self._q_hip[leg]])
 
     def hip_vel_deg_s(self, leg):
-        return math.degrees(self.data.qvel[self._v_hip[leg]])
+        return math.degrees(self._qvel[self._v_hip[leg]])
 
     def knee_angle_deg(self, leg):
-        return math.degrees(self.data.qpos[self._q_knee[leg]])
+        return math.degrees(self._qpos[self._q_knee[leg]])
 
     def knee_vel_deg_s(self, leg):
-        return math.degrees(self.data.qvel[self._v_knee[leg]])
+        return math.degrees(self._qvel[self._v_knee[leg]])
 
     def torso_pitch_deg(self):
-        return math.degrees(self.data.qpos[self._q_pitch])
+        return math.degrees(self._qpos[self._q_pitch])
 
     def torso_rate_deg_s(self):
-        return math.degrees(self.data.qvel[self._q_pitch])
+        return math.degrees(self._qvel[self._q_pitch])
 
     def hip_torque_nm(self, leg):
         """The torque actually applied at the hip output (after saturation)."""
