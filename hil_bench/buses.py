@@ -55,7 +55,7 @@ def _peripheral(fn):
         if clock.depth:
             return fn(self, *args, **kwargs)
         clock.depth = 1
-        now = clock.now      # the wall clock: cheap; the scheduler caps by CPU time (issue 13)
+        now = clock.now      # the scheduler's firmware clock: one clock for both (issue 12)
         t0 = now()
         try:
             return fn(self, *args, **kwargs)

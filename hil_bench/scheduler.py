@@ -5,23 +5,13 @@ advances exactly 1 ms per tick, so a run is deterministic for a given seed.
 Real time (`realtime=True`): tick k starts at t0 + k ms of the wall clock (a sleep until a
 little before the deadline, then a short spin); the start jitter is measured.
 
-Either way each tick's *firmware* time is measured: the tick's time minus the time spent
-inside simulated devices during that tick (the buses add that up in `TwinClock`), counted
-against the 1 ms budget.  In real time both are wall time, because there the deadline is the
-wall clock's.  In virtual time the firmware's cost is the CPU time of this thread (a shared
-machine preempting the bench is not the firmware's cost), but reading a thread's CPU clock is a
-system call (~1.7 us on this VM), and the buses make ~27 timed calls per tick: timing each in
-CPU time cost ~90 us per tick, more than the firmware itself (issue 13).  So the twins are
-timed on the wall clock (`perf_counter_ns`, no system call) and the tick on both clocks, and
-
-    firmware = min(tick CPU time, tick wall time - twin wall time)
-
-i.e. the wall time outside the twins, but never more than the CPU time the whole tick had.
-Without preemption that is exactly the CPU time outside the twins.  A preemption inside a twin
-call does not shrink the firmware's share (issue 12: subtracting wall-clock twin time from CPU
-time drove it towards 0 on a loaded host); one inside the firmware's own code can only charge it
-up to the twins' CPU time of that tick too much, never hide its cost.  The twins' share is the
-tick's CPU time minus that.
+Either way each tick's *firmware* time is measured: the time of the firmware's tick() minus
+the time spent inside simulated devices during that tick (the buses add that up in
+`TwinClock`), and counted against the 1 ms budget.  Both are read from ONE clock, the
+scheduler's (`TwinClock.now` is set to it when a run starts): in virtual time the CPU time of
+this thread (a shared machine preempting the bench is not the firmware's cost), in real time
+wall time, because there the deadline is the wall clock's.  (Subtracting wall-clock twin time
+from CPU time made the firmware share fall towards 0 on a loaded host: issue 12.)
 
 In virtual time the overruns are host CPU time of CPython running the firmware, which still
 varies with the host (caches, frequency, other tenants): reported (`deadline.overruns`, with
@@ -56,7 +46,7 @@ class TwinClock:
         self.ns = 0
         self.depth = 0
         self._t0 = 0
-        self.now = now      # the clock (ns): the wall clock, cheap to read (see the module doc)
+        self.now = now      # the clock (ns); Scheduler.run() sets it to its firmware clock
 
     def __enter__(self):
         if self.depth == 0:
@@ -191,7 +181,7 @@ class Scheduler:
         perf = time.perf_counter_ns
         fw_clock = perf if self.realtime else time.thread_time_ns
         clock = self.twin_clock
-        clock.now = perf          # twins on the wall clock, the tick on both (module doc)
+        clock.now = fw_clock      # twin time in the firmware's clock: one clock
         split = self.split_ns
         gc_was = gc.isenabled()
         gc.disable()
@@ -218,19 +208,14 @@ class Scheduler:
             t1 = perf()
             twins_before = clock.ns
             c1 = fw_clock()
-            w1 = perf()
             self.firmware_tick()
-            w2 = perf()
             c2 = fw_clock()
-            tick_ns = c2 - c1
-            # the wall time outside the twins, capped by the tick's CPU time (module doc)
-            fw_ns = min(tick_ns, w2 - w1 - (clock.ns - twins_before))
-            if fw_ns < 0:
-                fw_ns = 0
+            twin_ns = clock.ns - twins_before
+            fw_ns = max(0, (c2 - c1) - twin_ns)
             self.stats.add(fw_ns / 1000.0, jitter_us)
             split["world"] += t1 - t0
             split["firmware"] += fw_ns
-            split["twins"] += tick_ns - fw_ns
+            split["twins"] += twin_ns
             if self.after_tick is not None:
                 self.after_tick()
             if self.background is not None or self.ticks % GC_EVERY_TICKS == 0:

@@ -168,9 +168,8 @@ def test_scheduler_firmware_time_excludes_twin_time_but_keeps_its_own():
 def test_firmware_time_does_not_depend_on_how_long_the_host_keeps_twins_waiting():
     """Issue 12: twin time used to be wall time subtracted from the firmware's CPU time, so a
     loaded host (a twin preempted, here: sleeping 3 x 2 ms of wall time without CPU) drove the
-    firmware share towards 0.  The firmware's time is now the wall time outside the twins capped
-    by the tick's CPU time (issue 13: reading the CPU clock around every bus call cost more than
-    the firmware), so the firmware's own 0.3 ms stays 0.3 ms however long the twins wait."""
+    firmware share towards 0.  Both are CPU time of the bench thread now: the firmware's own
+    0.3 ms stays 0.3 ms however long the twins wait."""
     clock, spi, (a, _b), _ = wired(s=0.002, burn=time.sleep)
     rx = bytearray(2)
 
