@@ -65,7 +65,9 @@ def _part(code):
     if rel.startswith("devices" + os.sep) or base == "buses.py":
         return "twins"
     if base == "can_network.py":
-        return "can_log" if code.co_name in ("drain", "flush", "__call__") else "twins"
+        qual = getattr(code, "co_qualname", code.co_name)     # 3.11+: drain's comprehension too
+        return "can_log" if qual.startswith("CanRecorder.") or code.co_name in (
+            "drain", "flush", "__call__") else "twins"
     if rel.startswith("plant" + os.sep):
         return "world"
     return "glue"
