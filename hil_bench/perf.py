@@ -7,7 +7,8 @@ CPython (comparison), pinned to one core with `taskset -c 1` where available.  T
 session is timed N times; reported are the percentiles of the per-tick minimum over the repeats
 (the session is deterministic) and the median over repeats of each percentile (with the min..max
 spread); once more with the viper kernels off (plain twins), for their share.  Then the bench CLI
-gives the real-time factor and the wall-clock jitter of a --realtime run under load (one busy
+gives the real-time factor, `hil_bench.rtf` its CPU time split (firmware / twins / world / CAN
+log / twin timing / glue, `bench_split`), and the wall-clock jitter of a --realtime run under load (one busy
 loop per CPU), with the hypervisor's steal time during it.  Writes bench/results.json and prints
 a table.  Method and interpretation: docs/performance.md.
 """
@@ -241,6 +242,7 @@ def bench_cli(realtime_s):
         res["dynamic_sim_s"] = rep.get("sim_s")
         res["dynamic_expectations"] = rep.get("expectations")
         res["dynamic_deadline"] = rep.get("deadline")
+        res["split"] = rtf_split(tmp)
         if realtime_s <= 0:
             res["reason"] = "real-time run skipped (--realtime-s 0)"
             return res
@@ -282,6 +284,35 @@ def bench_cli(realtime_s):
             res["reason"] = "report.json of the --realtime run has no deadline.jitter_us"
         res["realtime_deadline"] = dl
     return res
+
+
+def rtf_split(tmp, extra=()):
+    """The bench's CPU time split firmware / twins / world / ... of the default scenario, from
+    `python -m hil_bench.rtf` (a sampling profiler, docs/performance.md §5.1): shares of one run,
+    which a loaded machine does not skew the way it skews wall or CPU time."""
+    path = os.path.join(tmp, "rtf.json")
+    r = subprocess.run([sys.executable, "-m", "hil_bench.rtf", "--top", "5", "--json", path]
+                       + list(extra), cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    if r.returncode != 0 or not os.path.exists(path):
+        return {"error": "hil_bench.rtf failed (rc %d): %s" % (r.returncode, _tail(r))}
+    with open(path) as f:
+        sp = json.load(f)
+    return {k: sp.get(k) for k in ("bench_realtime_factor", "cpu_realtime_factor", "share",
+                                   "us_per_tick", "mujoco_us_per_tick", "floor_us_per_tick",
+                                   "cpu_realtime_factor_ceiling", "hottest")}
+
+
+def _split_lines(sp):
+    sp = sp or {}
+    if sp.get("share"):
+        return ["bench split (CPU-time samples, hil_bench.rtf): %s; MuJoCo %s us/tick; floor "
+                "firmware + MuJoCo %s us/tick -> cpu_realtime_factor at most %s"
+                % (", ".join("%s %.1f %%" % (k, 100 * v) for k, v in sp["share"].items()),
+                   sp.get("mujoco_us_per_tick"), sp.get("floor_us_per_tick"),
+                   sp.get("cpu_realtime_factor_ceiling"))]
+    if sp.get("error"):
+        return ["bench split: %s" % sp["error"]]
+    return []
 
 
 def _steal_ms():
@@ -373,6 +404,7 @@ def table(results):
     lines.append("bench_realtime_factor %s; realtime_jitter_us %s%s"
                  % (results["bench_realtime_factor"], results["realtime_jitter_us"],
                     "" if not results["bench_reason"] else "  (%s)" % results["bench_reason"]))
+    lines.extend(_split_lines(results.get("bench_split")))
     prof = results["profile"]["stages"]
     lines.append("profile (unix, firmware share, us per tick, mean):")
     for name in sorted(prof, key=lambda k: k):
@@ -417,6 +449,7 @@ def main(argv=None):
         "heap_peak_bytes": bg["heap_live_peak_bytes"],
         "profile": prof["profile"],
         "bench_realtime_factor": bench.get("realtime_factor"),
+        "bench_split": bench.get("split"),
         "realtime_jitter_us": bench.get("realtime_jitter_us"),
         "bench_reason": bench.get("reason"),
         "bench": bench,
