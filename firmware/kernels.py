@@ -385,6 +385,332 @@ def atan2_mdeg(y: int, x: int) -> int:
     if z <= -180000:
         return 180000
     return z
+@micropython.viper
+def sup_pre(meas: ptr32, out: ptr32, s: ptr32, k: ptr32) -> int:
+    # firmware/control/supervisor.py pre_checks_plain step for step: the layouts of s (_S_*,
+    # _L_*) and of k (_K), the meas / out indices and every SF_* / T_* / W_* bit are named there.
+    # Signed words are sign-extended as in spline_sample.
+    h = 1
+    h <<= 31
+    sf = meas[12]
+    sb = k[32 + s[0]]
+    env_lo = (s[1] ^ h) - h
+    env_hi = (s[2] ^ h) - h
+    use_drive = s[17]
+    tq_i = s[18]
+    tq_n = s[19]
+    hip_min = (k[0] ^ h) - h
+    hip_max = k[1]
+    step_max = k[2]
+    live = 0
+    warn = 0
+    vleg = -1
+    vval = 0
+    toff = 0
+    imm = 0
+    leg = 0
+    while leg < 2:
+        b = 32 + leg * 16
+        bit = 1 << leg
+        a = (meas[leg] ^ h) - h
+        d = (meas[7 + leg] ^ h) - h
+        enc_bad = sf & bit                          # SF_HIP_ENC_L << leg
+        drv_bad = sf & ((0x280 << leg) | 0x800)     # DRIVE_LINK/FAULT << leg, BUS_OFF
+        if enc_bad == 0:
+            if a < hip_min or a > hip_max:
+                enc_bad = 1
+            elif s[b + 1] != 0:
+                p = (s[b] ^ h) - h
+                x = a - p
+                if x > step_max or x < 0 - step_max:
+                    warn |= 0x100                   # W_ENC
+                    j = s[b + 2] + 1
+                    if j >= k[3]:
+                        j = k[3]
+                        enc_bad = 1
+                    else:
+                        a = p
+                    s[b + 2] = j
+                else:
+                    s[b + 2] = 0
+        learned = s[b + 5]
+        if learned == 0 and enc_bad == 0 and drv_bad == 0:
+            x = d - a
+            if x > 0 - k[6] and x < k[6]:
+                sm = ((s[b + 4] ^ h) - h) + x
+                s[b + 4] = sm
+                n = s[b + 3] + 1
+                s[b + 3] = n
+                if n >= k[4]:
+                    s[b + 6] = sm >> k[5]
+                    learned = 1
+                    s[b + 5] = 1
+        off = (s[b + 6] ^ h) - h
+        can_sub = 0
+        if learned != 0 and drv_bad == 0:
+            can_sub = 1
+        if can_sub != 0 and enc_bad == 0:
+            x = d - off - a
+            if x > k[7] or x < 0 - k[7]:
+                n = s[b + 7] + 1
+                s[b + 7] = n
+                if n > k[8]:
+                    live |= 0x0004                  # T_ENC_XCHECK
+                    use_drive |= bit
+                    vleg = leg
+                    vval = x
+            else:
+                s[b + 7] = 0
+        if enc_bad != 0:
+            live |= 0x0001                          # T_HIP_ENC
+            if vleg < 0:
+                vleg = leg
+                vval = a
+            if can_sub == 0:
+                imm = 1
+                toff |= bit
+        if (enc_bad != 0 or (use_drive & bit) != 0) and can_sub != 0:
+            a = d - off
+        elif (use_drive & bit) != 0:
+            toff |= bit
+        meas[leg] = a
+        s[b] = a
+        s[b + 1] = 1
+        if sf & ((0x80 << leg) | 0x800):            # SF_DRIVE_LINK_L << leg, SF_BUS_OFF
+            n = s[b + 8] + 1
+            s[b + 8] = n
+            if n > k[12]:
+                live |= 0x0010                      # T_DRIVE_LINK
+                toff |= bit
+        else:
+            s[b + 8] = 0
+        if sf & (0x200 << leg):                     # SF_DRIVE_FAULT_L << leg
+            live |= 0x0020                          # T_DRIVE_FAULT
+            toff |= bit
+        if drv_bad == 0 and tq_n >= 8:
+            tq = (meas[9 + leg] ^ h) - h
+            x = k[19]
+            if tq > x or tq < 0 - x:
+                live |= 0x0800                      # T_TORQUE
+                vleg = leg
+                vval = tq
+            r0 = 64 + leg * 8
+            best = tq - ((s[r0 + ((tq_i - 2) & 7)] ^ h) - h)
+            if best < 0:
+                best = 0 - best
+            e = tq - ((s[r0 + ((tq_i - 3) & 7)] ^ h) - h)
+            if e < 0:
+                e = 0 - e
+            if e < best:
+                best = e
+            e = tq - ((s[r0 + ((tq_i - 4) & 7)] ^ h) - h)
+            if e < 0:
+                e = 0 - e
+            if e < best:
+                best = e
+            if best > k[17]:
+                n = s[b + 9] + 1
+                s[b + 9] = n
+                if n > k[18]:
+                    live |= 0x0800
+                    vleg = leg
+                    vval = best
+            else:
+                s[b + 9] = 0
+        else:
+            s[b + 9] = 0
+        if (sb & 4) != 0 and (toff & bit) == 0:    # active state
+            e = ((out[2 + leg] ^ h) - h) - a
+            if e > k[14] or e < 0 - k[14]:
+                n = s[b + 10] + 1
+                s[b + 10] = n
+                if n > k[15]:
+                    live |= 0x0400                  # T_TRACKING
+                    vleg = leg
+                    vval = e
+            else:
+                s[b + 10] = 0
+        else:
+            s[b + 10] = 0
+        if (sb & 2) != 0 and (a < env_lo or a > env_hi):   # walking state
+            n = s[b + 11] + 1
+            s[b + 11] = n
+            if n > k[16]:
+                live |= 0x4000                      # T_ENVELOPE
+                vleg = leg
+                vval = a
+        else:
+            s[b + 11] = 0
+        leg += 1
+    if sf & 0x0C:                                   # SF_KNEE_ENC_L | _R
+        live |= 0x0002                              # T_KNEE_ENC
+    if sf & 0x10:                                   # SF_ENC_EVENT
+        warn |= 0x100
+    if sf & 0x20:                                   # SF_IMU
+        warn |= 0x010                               # W_IMU
+        n = s[20]
+        if n < 0x3FFFFFFF:
+            n += 1
+        s[20] = n
+        if n > k[9]:
+            live |= 0x0008                          # T_IMU
+    else:
+        s[20] = 0
+    if sf & 0x40:                                   # SF_IMU_EVENT
+        warn |= 0x010
+    p = (meas[4] ^ h) - h
+    x = k[10]
+    if (sb & 1) != 0 and (sf & 0x20) == 0 and (p > x or p < 0 - x):
+        n = s[21]
+        if n < 0x3FFFFFFF:
+            n += 1
+        s[21] = n
+        if n > k[11]:
+            live |= 0x0008
+    else:
+        s[21] = 0
+    kl = meas[11]
+    kc = out[4]
+    seen = s[22] | (kl & 3)
+    s[22] = seen
+    x = (s[3] ^ h) - h
+    leg = 0
+    while leg < 2:
+        bit = 1 << leg
+        i = 44 + leg * 16                           # _L_LOCK_MS of the leg
+        if (kc & bit) != 0 and (kl & bit) == 0 and (seen & bit) != 0:
+            n = s[i] + 1
+            s[i] = n
+            if n > x:
+                live |= 0x0040                      # T_KNEE_LOCK
+        else:
+            s[i] = 0
+        leg += 1
+    if sf & 0x6000:                                 # SF_KNEE_LOCK_L | _R
+        live |= 0x0040
+    if sf & 0x18000:                                # SF_KNEE_DRV_L | _R
+        live |= 0x0080                              # T_KNEE_DRV
+    if sf & 0x20000:                                # SF_KNEE_WARN
+        warn |= 0x400                               # W_KNEE
+    r = 0
+    us = (meas[14] ^ h) - h
+    ov_t = s[24]
+    ov_n = s[23]
+    if ov_t > 0:
+        ov_t -= 1
+        if ov_t == 0:
+            ov_n = 0
+    if us > k[21]:
+        warn |= 0x040                               # W_OVERRUN
+        r |= 8                                      # _R_OVERRUN
+        if ov_n == 0:
+            ov_t = k[24]
+        ov_n += 1
+        if us >= k[22] or ov_n >= k[23]:
+            live |= 0x1000                          # T_OVERRUN
+            vval = us
+    s[24] = ov_t
+    s[23] = ov_n
+    if sf & 0x200000:                               # SF_BATT_LINK
+        warn |= 0x004                               # W_BATT_LINK
+    else:
+        x = (meas[13] ^ h) - h
+        if x >= 0 and x < k[25]:
+            warn |= 0x002                           # W_LOW_BATT
+        if x >= 0 and x < k[26]:
+            live |= 0x2000                          # T_BATTERY
+        x = (meas[15] ^ h) - h
+        if x > k[27] or x < ((k[28] ^ h) - h):
+            live |= 0x2000
+    if sf & 0x400000:                               # SF_BATT_ALARM
+        live |= 0x2000
+    low = warn & 0x006
+    if low != 0 and s[26] == 0:
+        r |= 2                                      # _R_CUE_LOW
+    s[26] = low
+    if sf & 0x080000:                               # SF_PILOT
+        warn |= 0x001                               # W_PILOT
+        if s[25] != 0:
+            r |= 4                                  # _R_CUE_PILOT
+        s[25] = 0
+    else:
+        s[25] = 1
+    if sf & 0x100000:                               # SF_LINK_ERR
+        warn |= 0x200
+    if sf & 0x040000:                               # SF_LOG
+        warn |= 0x008
+    if sf & 0x001000:                               # SF_CAN_WARN
+        warn |= 0x020
+    trips = s[4]
+    if (live | trips) != trips:
+        r |= 1                                      # _R_NEW
+    trips |= live
+    s[5] = live
+    s[6] = live | s[16]
+    s[7] = warn | s[14]
+    s[15] = s[15] | warn
+    s[8] = vleg
+    s[9] = vval
+    s[10] = toff
+    s[17] = use_drive
+    fault = 0
+    stop = 0
+    if trips != 0:
+        if (trips & 0x4FF4) != 0 or imm != 0 or (sb & 4) == 0:   # IMMEDIATE
+            fault = 1
+        else:
+            stop = 1
+    if (warn & 1) != 0 or low != 0:
+        stop = 1
+    s[12] = stop
+    x = 0
+    if trips != 0 or low != 0:
+        x = 1
+    s[13] = x
+    s[11] = fault
+    return r
+
+@micropython.viper
+def sup_post(out: ptr32, s: ptr32, k: ptr32, ctl: int) -> int:
+    # firmware/control/supervisor.py post_checks_plain step for step (layouts named there)
+    h = 1
+    h <<= 31
+    sb = k[32 + s[27]]
+    live = 0
+    i = s[18]
+    x = k[13]
+    leg = 0
+    while leg < 2:
+        b = 32 + leg * 16
+        r = (out[2 + leg] ^ h) - h
+        if (sb & 4) != 0 and s[b + 14] != 0:
+            d = r - ((s[b + 13] ^ h) - h)
+            if d > x or d < 0 - x:
+                live |= 0x0200                      # T_TRAJ
+        s[b + 13] = r
+        s[b + 14] = 1
+        s[64 + leg * 8 + i] = out[leg]
+        if (ctl >> (8 * leg)) & 1:
+            n = s[b + 15] + 1
+            s[b + 15] = n
+            if n > k[20]:
+                live |= 0x0800                      # T_TORQUE
+        else:
+            s[b + 15] = 0
+        leg += 1
+    s[18] = (i + 1) & 7
+    if s[19] < 8:
+        s[19] = s[19] + 1
+    kc = out[4]
+    allow = sb >> 3
+    if allow == 1:
+        allow = 1 << s[28]
+    bad = (kc ^ 3) & (allow ^ 3) & 3
+    if bad != 0:
+        out[4] = kc | bad
+        live |= 0x0100                              # T_KNEE_GUARD
+    s[16] = live
+    return live
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -396,6 +722,8 @@ gather = None
 tpdo2_mdeg = None
 pack_record = None
 atan2_mdeg = None
+sup_pre = None
+sup_post = None
 
 if HAVE_VIPER:
     from array import array
@@ -413,4 +741,6 @@ if HAVE_VIPER:
     tpdo2_mdeg = _ns["tpdo2_mdeg"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]
+    sup_pre = _ns["sup_pre"]
+    sup_post = _ns["sup_post"]
     _ns = None

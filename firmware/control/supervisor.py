@@ -26,6 +26,7 @@ from array import array
 
 from firmware.compat import const
 from firmware import params as P
+from firmware import kernels
 from firmware.control import fsm as F
 
 # ---- trips (bit index = position in the `faults` word) ---------------------------------------
@@ -175,6 +176,430 @@ _CUE_FAULT = const(8)
 _HOLD_MEASURED = const(0x4E04)   # ENC_XCHECK | TRAJ | TRACKING | TORQUE | ENVELOPE
 
 
+# ---- the tick's check state: one array("i") that one kernel reads and writes ------------------
+# Every per-tick check of pre() / post() runs in pre_checks / post_checks (the viper kernels
+# kernels.sup_pre / sup_post where the runtime has the native emitter, else the plain twins
+# below, which the kernels follow step for step).  They read and write only the words of
+# Supervisor._s (layout _S_*) and the constants in _K, and return what Python must still do:
+# the rare paths (latching a new trip with its details, cues, the overrun count) stay in the
+# Supervisor's methods.  Words 0..31 are inputs, outputs and scalar state, then one block of
+# _S_LEGW words per leg, then the commanded-torque ring.
+_S_ST = const(0)          # in (pre): FSM state
+_S_ENV_LO = const(1)      # in: walking envelope of the running plan, mdeg
+_S_ENV_HI = const(2)
+_S_LOCK_LIM = const(3)    # in: ms a commanded-locked knee may read unlocked (plan + slack)
+_S_TRIPS = const(4)       # in: trips latched before this tick's checks
+_S_RAW = const(5)         # out: trip conditions pre() found this tick
+_S_LIVE = const(6)        # out: _S_RAW | post's conditions of the last tick (the reset needs 0)
+_S_WARN = const(7)        # out: warnings live this tick | _S_NOTE
+_S_VLEG = const(8)        # out: leg and value of the last condition found (first-trip details)
+_S_VVAL = const(9)
+_S_TOFF = const(10)       # out: bit leg: command 0 torque
+_S_FAULT = const(11)      # out: the FSM's fault input
+_S_STOP = const(12)       # out: finish the step, then stop
+_S_BLOCK = const(13)      # out: refuse a new walk
+_S_NOTE = const(14)       # in: W_PARAMS from boot (note_params)
+_S_SEEN = const(15)       # warnings latched since the last reset
+_S_POST_LIVE = const(16)  # post's trip conditions of the last tick
+_S_USE_DRIVE = const(17)  # bit leg: the drive position replaces the hip encoder (latched)
+_S_TQ_I = const(18)       # torque ring: next slot, number filled (up to _TQ_RING)
+_S_TQ_N = const(19)
+_S_IMU_MS = const(20)     # debouncers, ms (saturate at _CNT_MAX)
+_S_PITCH_MS = const(21)
+_S_KNEE_SEEN = const(22)  # bit leg: the knee read locked at least once
+_S_OV_N = const(23)       # overruns in the current window, ticks left in it
+_S_OV_T = const(24)
+_S_PILOT_OK = const(25)   # the pilot link was up last tick
+_S_LOW_WAS = const(26)    # low-battery warning bits of the last tick
+_S_PST = const(27)        # in (post): FSM state after its step, and its swing leg
+_S_SWING = const(28)
+_S_LEG = const(32)        # per leg: _S_LEGW words from _S_LEG + leg * _S_LEGW
+_S_LEGW = const(16)
+_L_PREV_HIP = const(0)    # last sanitised hip angle, mdeg, and whether there is one
+_L_HAVE_PREV = const(1)
+_L_JUMPS = const(2)       # consecutive implausible encoder steps
+_L_LEARN_N = const(3)     # drive-vs-encoder offset learning: samples, sum of differences
+_L_LEARN_SUM = const(4)
+_L_LEARNED = const(5)
+_L_OFFSET = const(6)      # drive position - hip encoder, mdeg
+_L_XC_MS = const(7)       # debouncers, ms
+_L_DRV_MS = const(8)
+_L_TQF_MS = const(9)
+_L_TRACK_MS = const(10)
+_L_ENV_MS = const(11)
+_L_LOCK_MS = const(12)
+_L_PREV_REF = const(13)   # post: last reference and whether it is one
+_L_REF_OK = const(14)
+_L_SAT_MS = const(15)
+_S_TQ = const(64)         # commanded torques, _TQ_RING words per leg
+_S_WORDS = const(80)
+_CNT_MAX = const(0x3FFFFFFF)   # the IMU / pitch debouncers stop here (were unbounded ints)
+
+# pre_checks' result: what Python still does this tick
+_R_NEW = const(1)         # a trip condition not latched yet: _raise()
+_R_CUE_LOW = const(2)     # low battery / battery link lost, onset: cue
+_R_CUE_PILOT = const(4)   # pilot link lost, onset: cue
+_R_OVERRUN = const(8)     # one tick over budget: count it
+
+# Per FSM state: bit 0 upright, bit 1 walk, bit 2 active, bits 3..4 the knees that may be
+# commanded unlocked (_SWING_UNLOCK).
+_SB_UPRIGHT = const(1)
+_SB_WALK = const(2)
+_SB_ACTIVE = const(4)
+_SB_UNLOCK_SHIFT = const(3)
+_STATE_BITS = bytes([_UPRIGHT[i] | (_WALK[i] << 1) | (_ACTIVE[i] << 2) | (_SWING_UNLOCK[i] << 3)
+                     for i in range(13)])
+
+# The kernels' constants (the viper source names its thresholds by these indices; the plain
+# twins use the consts themselves and test_kernels checks the table against them).
+_K_STATE = const(32)      # _STATE_BITS from here
+_K = array("i", [
+    HIP_MIN_MDEG, HIP_MAX_MDEG, ENC_STEP_MAX_MDEG, ENC_JUMPS_TRIP,        # 0..3
+    LEARN_TICKS, _LEARN_SHIFT, _DIFF_CAP, XCHECK_MDEG,                   # 4..7
+    XCHECK_MS, IMU_TRIP_MS, PITCH_MAX_MDEG, PITCH_MS,                    # 8..11
+    DRIVE_LINK_MS, REF_STEP_MAX_MDEG, TRACK_MAX_MDEG, TRACK_MS,          # 12..15
+    ENVELOPE_MS, TORQUE_FOLLOW_MNM, TORQUE_FOLLOW_MS, TORQUE_DRIVE_MAX_MNM,  # 16..19
+    SAT_MS, OVERRUN_US, MISSED_US, OVERRUNS_TRIP,                        # 20..23
+    OVERRUN_WINDOW, BATT_LOW_PCT, BATT_CRIT_PCT, BATT_TEMP_MAX_DC,       # 24..27
+    BATT_TEMP_MIN_DC, 0, 0, 0] + list(_STATE_BITS))                      # 28, 32..44
+
+# FSM constants the tick compares against (firmware/control/fsm.py; test_kernels checks them)
+_ST_FAULT = const(12)             # F.FAULT
+_FAULT_KNEE_TIMEOUT = const(2)    # F.FAULT_KNEE_TIMEOUT
+
+
+def pre_checks_plain(meas, out, s, k):
+    """The plain twin of kernels.sup_pre: every per-tick check of Supervisor.pre() on the words
+    of s (_S_*); sanitises the hip angles in meas in place.  k (_K) is the kernel's constant
+    table, unused here.  Returns _R_* bits.  Word ranges: every value fits an int32 as long as
+    the drive positions stay within +-2**30 mdeg (can_drive's _LIM30 bounds them)."""
+    sf = meas[_M_SENSOR_FLAGS]
+    sb = _STATE_BITS[s[_S_ST]]
+    env_lo = s[_S_ENV_LO]
+    env_hi = s[_S_ENV_HI]
+    use_drive = s[_S_USE_DRIVE]
+    tq_i = s[_S_TQ_I]
+    tq_full = s[_S_TQ_N] >= _TQ_RING
+    live = 0
+    warn = 0
+    vleg = -1
+    vval = 0
+    toff = 0
+    imm = 0
+
+    # --- hips: range, rate, learned offset, cross-check, substitution; drives; torque --------
+    for leg in range(2):
+        b = _S_LEG + leg * _S_LEGW
+        bit = 1 << leg
+        a = meas[_M_HIP_L + leg]
+        d = meas[_M_DRV_POS_L + leg]
+        enc_bad = sf & (SF_HIP_ENC_L << leg)
+        drv_bad = sf & (((SF_DRIVE_LINK_L | SF_DRIVE_FAULT_L) << leg) | SF_BUS_OFF)
+        if not enc_bad:
+            if a < HIP_MIN_MDEG or a > HIP_MAX_MDEG:
+                enc_bad = 1
+            elif s[b + _L_HAVE_PREV]:
+                p = s[b + _L_PREV_HIP]
+                step = a - p
+                if step > ENC_STEP_MAX_MDEG or step < -ENC_STEP_MAX_MDEG:
+                    warn |= W_ENC
+                    j = s[b + _L_JUMPS] + 1
+                    if j >= ENC_JUMPS_TRIP:
+                        j = ENC_JUMPS_TRIP
+                        enc_bad = 1
+                    else:
+                        a = p                  # hold one implausible sample
+                    s[b + _L_JUMPS] = j
+                else:
+                    s[b + _L_JUMPS] = 0
+        learned = s[b + _L_LEARNED]
+        if not learned and not enc_bad and not drv_bad:
+            x = d - a
+            if -_DIFF_CAP < x < _DIFF_CAP:
+                sm = s[b + _L_LEARN_SUM] + x
+                s[b + _L_LEARN_SUM] = sm
+                n = s[b + _L_LEARN_N] + 1
+                s[b + _L_LEARN_N] = n
+                if n >= LEARN_TICKS:
+                    s[b + _L_OFFSET] = sm >> _LEARN_SHIFT
+                    learned = 1
+                    s[b + _L_LEARNED] = 1
+        off = s[b + _L_OFFSET]
+        can_sub = learned and not drv_bad
+        if can_sub and not enc_bad:
+            x = d - off - a
+            if x > XCHECK_MDEG or x < -XCHECK_MDEG:
+                n = s[b + _L_XC_MS] + 1
+                s[b + _L_XC_MS] = n
+                if n > XCHECK_MS:
+                    live |= T_ENC_XCHECK
+                    use_drive |= bit
+                    vleg = leg
+                    vval = x
+            else:
+                s[b + _L_XC_MS] = 0
+        if enc_bad:
+            live |= T_HIP_ENC
+            if vleg < 0:
+                vleg = leg
+                vval = a
+            if not can_sub:
+                imm = 1                        # no substitute: T_HIP_ENC acts at once
+                toff |= bit
+        if (enc_bad or use_drive & bit) and can_sub:
+            a = d - off
+        elif use_drive & bit:
+            toff |= bit                        # neither source can be trusted
+        meas[_M_HIP_L + leg] = a
+        s[b + _L_PREV_HIP] = a
+        s[b + _L_HAVE_PREV] = 1
+        # drives: link and fault, per leg
+        if sf & (SF_BUS_OFF | (SF_DRIVE_LINK_L << leg)):
+            n = s[b + _L_DRV_MS] + 1
+            s[b + _L_DRV_MS] = n
+            if n > DRIVE_LINK_MS:
+                live |= T_DRIVE_LINK
+                toff |= bit
+        else:
+            s[b + _L_DRV_MS] = 0
+        if sf & (SF_DRIVE_FAULT_L << leg):
+            live |= T_DRIVE_FAULT
+            toff |= bit
+        # drive torque follows the command of 2..4 ticks earlier (drive latency)
+        if not drv_bad and tq_full:
+            tq = meas[_M_DRV_TQ_L + leg]
+            if tq > TORQUE_DRIVE_MAX_MNM or tq < -TORQUE_DRIVE_MAX_MNM:
+                live |= T_TORQUE
+                vleg = leg
+                vval = tq
+            r0 = _S_TQ + leg * _TQ_RING
+            best = tq - s[r0 + ((tq_i - 2) & _TQ_MASK)]
+            if best < 0:
+                best = -best
+            e = tq - s[r0 + ((tq_i - 3) & _TQ_MASK)]
+            if e < 0:
+                e = -e
+            if e < best:
+                best = e
+            e = tq - s[r0 + ((tq_i - 4) & _TQ_MASK)]
+            if e < 0:
+                e = -e
+            if e < best:
+                best = e
+            if best > TORQUE_FOLLOW_MNM:
+                n = s[b + _L_TQF_MS] + 1
+                s[b + _L_TQF_MS] = n
+                if n > TORQUE_FOLLOW_MS:
+                    live |= T_TORQUE
+                    vleg = leg
+                    vval = best
+            else:
+                s[b + _L_TQF_MS] = 0
+        else:
+            s[b + _L_TQF_MS] = 0
+        # tracking (active states) and the walking envelope, against last tick's reference
+        if sb & _SB_ACTIVE and not toff & bit:
+            e = out[_O_REF_L + leg] - a
+            if e > TRACK_MAX_MDEG or e < -TRACK_MAX_MDEG:
+                n = s[b + _L_TRACK_MS] + 1
+                s[b + _L_TRACK_MS] = n
+                if n > TRACK_MS:
+                    live |= T_TRACKING
+                    vleg = leg
+                    vval = e
+            else:
+                s[b + _L_TRACK_MS] = 0
+        else:
+            s[b + _L_TRACK_MS] = 0
+        if sb & _SB_WALK and (a < env_lo or a > env_hi):
+            n = s[b + _L_ENV_MS] + 1
+            s[b + _L_ENV_MS] = n
+            if n > ENVELOPE_MS:
+                live |= T_ENVELOPE
+                vleg = leg
+                vval = a
+        else:
+            s[b + _L_ENV_MS] = 0
+
+    if sf & (SF_KNEE_ENC_L | SF_KNEE_ENC_R):
+        live |= T_KNEE_ENC
+    if sf & SF_ENC_EVENT:
+        warn |= W_ENC
+
+    # --- IMU: staleness and plausibility ----------------------------------------------------
+    if sf & SF_IMU:
+        warn |= W_IMU
+        n = s[_S_IMU_MS]
+        if n < _CNT_MAX:
+            n += 1
+        s[_S_IMU_MS] = n
+        if n > IMU_TRIP_MS:
+            live |= T_IMU
+    else:
+        s[_S_IMU_MS] = 0
+    if sf & SF_IMU_EVENT:
+        warn |= W_IMU
+    p = meas[_M_PITCH]
+    if sb & _SB_UPRIGHT and not sf & SF_IMU and (p > PITCH_MAX_MDEG or p < -PITCH_MAX_MDEG):
+        n = s[_S_PITCH_MS]
+        if n < _CNT_MAX:
+            n += 1
+        s[_S_PITCH_MS] = n
+        if n > PITCH_MS:
+            live |= T_IMU
+    else:
+        s[_S_PITCH_MS] = 0
+
+    # --- knees: lock verification, clutch and stepper faults --------------------------------
+    kl = meas[_M_KNEE_LOCKED]
+    kc = out[_O_KNEE_CMD]
+    seen = s[_S_KNEE_SEEN] | (kl & 3)
+    s[_S_KNEE_SEEN] = seen
+    lim = s[_S_LOCK_LIM]
+    for leg in range(2):
+        bit = 1 << leg
+        i = _S_LEG + leg * _S_LEGW + _L_LOCK_MS
+        if kc & bit and not kl & bit and seen & bit:
+            n = s[i] + 1
+            s[i] = n
+            if n > lim:
+                live |= T_KNEE_LOCK
+        else:
+            s[i] = 0
+    if sf & (SF_KNEE_LOCK_L | SF_KNEE_LOCK_R):
+        live |= T_KNEE_LOCK
+    if sf & (SF_KNEE_DRV_L | SF_KNEE_DRV_R):
+        live |= T_KNEE_DRV
+    if sf & SF_KNEE_WARN:
+        warn |= W_KNEE
+
+    # --- tick time ----------------------------------------------------------------------------
+    r = 0
+    us = meas[_M_TICK_US]
+    ov_t = s[_S_OV_T]
+    ov_n = s[_S_OV_N]
+    if ov_t > 0:
+        ov_t -= 1
+        if ov_t == 0:
+            ov_n = 0
+    if us > OVERRUN_US:
+        warn |= W_OVERRUN
+        r |= _R_OVERRUN
+        if ov_n == 0:
+            ov_t = OVERRUN_WINDOW
+        ov_n += 1
+        if us >= MISSED_US or ov_n >= OVERRUNS_TRIP:
+            live |= T_OVERRUN
+            vval = us
+    s[_S_OV_T] = ov_t
+    s[_S_OV_N] = ov_n
+
+    # --- smart battery ------------------------------------------------------------------------
+    if sf & SF_BATT_LINK:
+        warn |= W_BATT_LINK
+    else:
+        pct = meas[_M_BATTERY_PCT]
+        if 0 <= pct < BATT_LOW_PCT:
+            warn |= W_LOW_BATT
+        if 0 <= pct < BATT_CRIT_PCT:
+            live |= T_BATTERY
+        t = meas[_M_BATT_TEMP]
+        if t > BATT_TEMP_MAX_DC or t < BATT_TEMP_MIN_DC:
+            live |= T_BATTERY
+    if sf & SF_BATT_ALARM:
+        live |= T_BATTERY
+    low = warn & (W_LOW_BATT | W_BATT_LINK)
+    if low and not s[_S_LOW_WAS]:
+        r |= _R_CUE_LOW
+    s[_S_LOW_WAS] = low
+
+    # --- links and log ------------------------------------------------------------------------
+    if sf & SF_PILOT:
+        warn |= W_PILOT
+        if s[_S_PILOT_OK]:
+            r |= _R_CUE_PILOT
+        s[_S_PILOT_OK] = 0
+    else:
+        s[_S_PILOT_OK] = 1
+    if sf & SF_LINK_ERR:
+        warn |= W_LINK
+    if sf & SF_LOG:
+        warn |= W_LOG
+    if sf & SF_CAN_WARN:
+        warn |= W_CAN
+
+    # --- latch (the trips after _raise() are trips | live), decide ---------------------------
+    trips = s[_S_TRIPS]
+    if live & ~trips:
+        r |= _R_NEW
+    trips |= live
+    s[_S_RAW] = live
+    s[_S_LIVE] = live | s[_S_POST_LIVE]
+    s[_S_WARN] = warn | s[_S_NOTE]
+    s[_S_SEEN] |= warn
+    s[_S_VLEG] = vleg
+    s[_S_VVAL] = vval
+    s[_S_TOFF] = toff
+    s[_S_USE_DRIVE] = use_drive
+    fault = 0
+    stop = 0
+    if trips:
+        if (trips & IMMEDIATE) or imm or not sb & _SB_ACTIVE:
+            fault = 1
+        else:
+            stop = 1                   # deferred: finish the step, FAULT when static
+    if warn & W_PILOT or low:
+        stop = 1                       # finish the current step, no continuous walking
+    s[_S_STOP] = stop
+    s[_S_BLOCK] = 1 if (trips or low) else 0
+    s[_S_FAULT] = fault
+    return r
+
+
+def post_checks_plain(out, s, k, ctl_flags):
+    """The plain twin of kernels.sup_post: reference continuity, the commanded-torque ring,
+    torque saturation and the knee-unlock cross-check (may lock a knee in out[O_KNEE_CMD]), on
+    the words of s; k unused.  Returns post's trip conditions (also kept in s[_S_POST_LIVE])."""
+    sb = _STATE_BITS[s[_S_PST]]
+    live = 0
+    i = s[_S_TQ_I]
+    for leg in range(2):
+        b = _S_LEG + leg * _S_LEGW
+        r = out[_O_REF_L + leg]
+        if sb & _SB_ACTIVE and s[b + _L_REF_OK]:
+            d = r - s[b + _L_PREV_REF]
+            if d > REF_STEP_MAX_MDEG or d < -REF_STEP_MAX_MDEG:
+                live |= T_TRAJ
+        s[b + _L_PREV_REF] = r
+        s[b + _L_REF_OK] = 1
+        s[_S_TQ + leg * _TQ_RING + i] = out[_O_TAU_L + leg]
+        if (ctl_flags >> (8 * leg)) & 1:
+            n = s[b + _L_SAT_MS] + 1
+            s[b + _L_SAT_MS] = n
+            if n > SAT_MS:
+                live |= T_TORQUE
+        else:
+            s[b + _L_SAT_MS] = 0
+    s[_S_TQ_I] = (i + 1) & _TQ_MASK
+    if s[_S_TQ_N] < _TQ_RING:
+        s[_S_TQ_N] += 1
+    # a knee may be commanded unlocked only where the seed unlocks it on purpose
+    kc = out[_O_KNEE_CMD]
+    allow = sb >> _SB_UNLOCK_SHIFT
+    if allow == 1:
+        allow = 1 << s[_S_SWING]
+    bad = (~kc) & 3 & ~allow
+    if bad:
+        out[_O_KNEE_CMD] = kc | bad
+        live |= T_KNEE_GUARD
+    s[_S_POST_LIVE] = live
+    return live
+
+
+pre_checks = kernels.sup_pre or pre_checks_plain
+post_checks = kernels.sup_post or post_checks_plain
+
+
 def _bit_index(b):
     i = 0
     while b > 1:
@@ -194,14 +619,8 @@ def faults_names(word):
 class Supervisor:
     def __init__(self):
         self.trips = 0             # latched until reset
-        self.warn = 0              # live this tick
-        self.warn_seen = 0         # latched until reset
-        self.live = 0              # trip conditions present this tick (reset needs 0)
-        self.fault = 0             # what the FSM gets this tick (0/1)
         self.stop = 0              # walking must stop at the next static state
-        self.block_walk = 0        # refuse first_step / single_stance entries
         self.torque_off = 0        # bit leg: command 0 torque (no drive or no measurement)
-        self.use_drive = 0         # bit leg: the drive position replaces the hip encoder
         self.cue = 0               # one-shot cue for this tick's actuate()
         self.ticks = 0
         self.first_code = 0        # T index + 1 of the first trip since the last reset
@@ -216,43 +635,66 @@ class Supervisor:
         self.overruns = 0
         self.back_held = 0         # set by the loop from the pilot events
         self.fwd_held = 0
-        self.params_note = 0       # W_PARAMS from boot (note_params)
         self.hold_ref = array("i", [0, 0])
-        # hips
-        self._prev_hip = array("i", [0, 0])
-        self._have_prev = bytearray(2)
-        self._jumps = bytearray(2)
-        self._learn_n = array("i", [0, 0])
-        self._learn_sum = array("i", [0, 0])
-        self.learned = bytearray(2)
-        self.offset = array("i", [0, 0])   # drive position - hip encoder, mdeg
-        self._xc_ms = array("i", [0, 0])
-        self._env_ms = array("i", [0, 0])
-        self._track_ms = array("i", [0, 0])
-        self._prev_ref = array("i", [0, 0])
-        self._ref_ok = bytearray(2)
-        self._tq = array("i", [0] * (2 * _TQ_RING))
-        self._tq_i = 0
-        self._tq_n = 0
-        self._tqf_ms = array("i", [0, 0])
-        self._sat_ms = array("i", [0, 0])
-        # other debouncers
-        self._drv_ms = array("i", [0, 0])
-        self._imu_ms = 0
-        self._pitch_ms = 0
-        self._lock_ms = array("i", [0, 0])
-        self._knee_seen_locked = 0
-        self._ov_n = 0
-        self._ov_t = 0
+        # every per-tick check's state and result (layout _S_*: pre_checks / post_checks)
+        self._s = array("i", [0] * _S_WORDS)
         self._back_ms = 0
-        self._post_live = 0
-        self._pilot_was_ok = 0
-        self._low_was = 0
         # reset handshake (tick <-> background)
         self._reset_phase = 0      # 1 requested by the tick, 2 waiting for the tick to clear
         self._clear_req = 0
         self._cleared = 0
 
+    # The results that only the background, gate_forward() and the tests read live in _s:
+    @property
+    def live(self):
+        """Trip conditions present this tick (the reset needs 0)."""
+        return self._s[_S_LIVE]
+
+    @property
+    def warn(self):
+        """Warnings live this tick."""
+        return self._s[_S_WARN]
+
+    @property
+    def warn_seen(self):
+        """Warnings latched until the reset."""
+        return self._s[_S_SEEN]
+
+    @warn_seen.setter
+    def warn_seen(self, v):
+        self._s[_S_SEEN] = v
+
+    @property
+    def fault(self):
+        """What the FSM got this tick (0/1)."""
+        return self._s[_S_FAULT]
+
+    @property
+    def block_walk(self):
+        """Refuse first_step / single_stance entries."""
+        return self._s[_S_BLOCK]
+
+    @property
+    def params_note(self):
+        """W_PARAMS from boot (note_params)."""
+        return self._s[_S_NOTE]
+
+    @property
+    def use_drive(self):
+        """Bit leg: the drive position replaces the hip encoder."""
+        return self._s[_S_USE_DRIVE]
+
+    @property
+    def learned(self):
+        """Per leg: the drive-vs-encoder offset is learned (1/0)."""
+        s = self._s
+        return (s[_S_LEG + _L_LEARNED], s[_S_LEG + _S_LEGW + _L_LEARNED])
+
+    @property
+    def offset(self):
+        """Per leg: drive position - hip encoder, mdeg (once learned)."""
+        s = self._s
+        return (s[_S_LEG + _L_OFFSET], s[_S_LEG + _S_LEGW + _L_OFFSET])
     # ================================================================== background
     def envelope(self, plan):
         """(lo, hi) mdeg: the walking envelope around the planned extremes of `plan` (the plan
@@ -275,9 +717,9 @@ class Supervisor:
             bad = 1
         if not newest_ok:
             bad = 1
-        self.params_note = W_PARAMS if bad else 0
+        self._s[_S_NOTE] = W_PARAMS if bad else 0
         if bad:
-            self.warn_seen |= W_PARAMS
+            self._s[_S_SEEN] |= W_PARAMS
             self.cue = _CUE_REJECTED
         return bad
 
@@ -330,7 +772,7 @@ class Supervisor:
         return target, back ^ used
 
     def faults_word(self):
-        return (self.trips | (self.warn_seen << WARN_SHIFT) | (self.first_code << FIRST_SHIFT))
+        return (self.trips | (self._s[_S_SEEN] << WARN_SHIFT) | (self.first_code << FIRST_SHIFT))
 
     # ================================================================== tick
     def _raise(self, live, state, leg, value):
@@ -350,7 +792,7 @@ class Supervisor:
     def gate_forward(self, fwd_edge, state):
         """Refuse a new walk (first_step from standing, single_stance from static split stance)
         while the battery is low or a deferred trip waits.  Returns the edge to pass on."""
-        if fwd_edge and self.block_walk and (state == F.STANDING or state == F.STATIC_SPLIT_STANCE):
+        if fwd_edge and self._s[_S_BLOCK] and (state == F.STANDING or state == F.STATIC_SPLIT_STANCE):
             self.refused_walks += 1
             self.cue = _CUE_LOW_BATTERY if self.warn & (W_LOW_BATT | W_BATT_LINK) else _CUE_REJECTED
             return 0
@@ -359,317 +801,73 @@ class Supervisor:
     def pre(self, meas, out, fsm):
         """Before the FSM step: check the inputs, sanitise the hip angles (in place), decide the
         fault input, stop request and torque-off.  `out` still holds the previous tick's
-        outputs.  Returns the FSM fault input (0/1)."""
+        outputs.  Returns the FSM fault input (0/1).  The checks themselves are pre_checks (one
+        kernel call); what stays here is their inputs and the rare paths."""
         self.ticks = (self.ticks + 1) & _MASK30
         if self._clear_req:
             self._clear()
-        sf = meas[_M_SENSOR_FLAGS]
+        s = self._s
         st = fsm.state
         # The running set's limits, read from the plan the FSM runs (the loop switches the plan
         # and everything derived from its set in one tick: docs/fsm.md).
         plan = fsm.plan
-        env_lo = plan.walk_lo_mdeg - ENVELOPE_MARGIN_MDEG
-        env_hi = plan.walk_hi_mdeg + ENVELOPE_MARGIN_MDEG
-        live = 0
-        warn = 0
-        vleg = -1
-        vval = 0
-        toff = 0
-        imm = 0
-
-        # --- hips: range, rate, learned offset, cross-check, substitution ---------------------
-        # (the per-leg arrays in locals: one attribute lookup per tick instead of one per use)
-        prev_hip = self._prev_hip
-        jumps = self._jumps
-        learn_sum = self._learn_sum
-        learn_n = self._learn_n
-        xc_ms = self._xc_ms
-        drv_ms = self._drv_ms
-        tqf_ms = self._tqf_ms
-        track_ms = self._track_ms
-        env_ms = self._env_ms
-        have_prev = self._have_prev
-        learned = self.learned
-        offset = self.offset
-        tq_ring = self._tq
-        tq_i = self._tq_i
-        tq_full = self._tq_n >= _TQ_RING
-        active = _ACTIVE[st]
-        walk = _WALK[st]
-        for leg in range(2):
-            a = meas[_M_HIP_L + leg]
-            d = meas[_M_DRV_POS_L + leg]
-            enc_bad = sf & (SF_HIP_ENC_L << leg)
-            drv_bad = (sf & ((SF_DRIVE_LINK_L | SF_DRIVE_FAULT_L) << leg)) | (sf & SF_BUS_OFF)
-            if not enc_bad:
-                if a < HIP_MIN_MDEG or a > HIP_MAX_MDEG:
-                    enc_bad = 1
-                elif have_prev[leg]:
-                    step = a - prev_hip[leg]
-                    if step > ENC_STEP_MAX_MDEG or step < -ENC_STEP_MAX_MDEG:
-                        warn |= W_ENC
-                        j = jumps[leg] + 1
-                        if j >= ENC_JUMPS_TRIP:
-                            j = ENC_JUMPS_TRIP
-                            enc_bad = 1
-                        else:
-                            a = prev_hip[leg]      # hold one implausible sample
-                        jumps[leg] = j
-                    else:
-                        jumps[leg] = 0
-            if not learned[leg] and not enc_bad and not drv_bad:
-                x = d - a
-                if -_DIFF_CAP < x < _DIFF_CAP:
-                    learn_sum[leg] += x
-                    n = learn_n[leg] + 1
-                    learn_n[leg] = n
-                    if n >= LEARN_TICKS:
-                        offset[leg] = learn_sum[leg] >> _LEARN_SHIFT
-                        learned[leg] = 1
-            can_sub = learned[leg] and not drv_bad
-            if learned[leg] and not enc_bad and not drv_bad:
-                x = d - offset[leg] - a
-                if x > XCHECK_MDEG or x < -XCHECK_MDEG:
-                    n = xc_ms[leg] + 1
-                    xc_ms[leg] = n
-                    if n > XCHECK_MS:
-                        live |= T_ENC_XCHECK
-                        self.use_drive |= 1 << leg
-                        vleg = leg
-                        vval = x
-                else:
-                    xc_ms[leg] = 0
-            if enc_bad:
-                live |= T_HIP_ENC
-                if vleg < 0:
-                    vleg = leg
-                    vval = a
-                if not can_sub:
-                    imm |= T_HIP_ENC
-                    toff |= 1 << leg
-            if (enc_bad or (self.use_drive >> leg) & 1) and can_sub:
-                a = d - offset[leg]
-            elif (self.use_drive >> leg) & 1:
-                toff |= 1 << leg                      # neither source can be trusted
-            meas[_M_HIP_L + leg] = a
-            prev_hip[leg] = a
-            have_prev[leg] = 1
-            # drives: link and fault, per leg
-            if sf & (SF_BUS_OFF | (SF_DRIVE_LINK_L << leg)):
-                n = drv_ms[leg] + 1
-                drv_ms[leg] = n
-                if n > DRIVE_LINK_MS:
-                    live |= T_DRIVE_LINK
-                    toff |= 1 << leg
-            else:
-                drv_ms[leg] = 0
-            if sf & (SF_DRIVE_FAULT_L << leg):
-                live |= T_DRIVE_FAULT
-                toff |= 1 << leg
-            # drive torque follows the command of 2..4 ticks earlier (drive latency)
-            if not drv_bad and tq_full:
-                tq = meas[_M_DRV_TQ_L + leg]
-                if tq > TORQUE_DRIVE_MAX_MNM or tq < -TORQUE_DRIVE_MAX_MNM:
-                    live |= T_TORQUE
-                    vleg = leg
-                    vval = tq
-                # the closest of the commands 2, 3 and 4 ticks back (written out: no loop)
-                r0 = leg * _TQ_RING
-                best = tq - tq_ring[r0 + ((tq_i - 2) & _TQ_MASK)]
-                if best < 0:
-                    best = -best
-                e = tq - tq_ring[r0 + ((tq_i - 3) & _TQ_MASK)]
-                if e < 0:
-                    e = -e
-                if e < best:
-                    best = e
-                e = tq - tq_ring[r0 + ((tq_i - 4) & _TQ_MASK)]
-                if e < 0:
-                    e = -e
-                if e < best:
-                    best = e
-                if best > TORQUE_FOLLOW_MNM:
-                    n = tqf_ms[leg] + 1
-                    tqf_ms[leg] = n
-                    if n > TORQUE_FOLLOW_MS:
-                        live |= T_TORQUE
-                        vleg = leg
-                        vval = best
-                else:
-                    tqf_ms[leg] = 0
-            else:
-                tqf_ms[leg] = 0
-            # tracking (active states) and the walking envelope, against last tick's reference
-            a = meas[_M_HIP_L + leg]
-            if active and not (toff >> leg) & 1:
-                e = out[_O_REF_L + leg] - a
-                if e > TRACK_MAX_MDEG or e < -TRACK_MAX_MDEG:
-                    n = track_ms[leg] + 1
-                    track_ms[leg] = n
-                    if n > TRACK_MS:
-                        live |= T_TRACKING
-                        vleg = leg
-                        vval = e
-                else:
-                    track_ms[leg] = 0
-            else:
-                track_ms[leg] = 0
-            if walk and (a < env_lo or a > env_hi):
-                n = env_ms[leg] + 1
-                env_ms[leg] = n
-                if n > ENVELOPE_MS:
-                    live |= T_ENVELOPE
-                    vleg = leg
-                    vval = a
-            else:
-                env_ms[leg] = 0
-
-        if sf & (SF_KNEE_ENC_L | SF_KNEE_ENC_R):
-            live |= T_KNEE_ENC
-        if sf & SF_ENC_EVENT:
-            warn |= W_ENC
-
-        # --- IMU: staleness and plausibility ----------------------------------------------------
-        if sf & SF_IMU:
-            warn |= W_IMU
-            self._imu_ms += 1
-            if self._imu_ms > IMU_TRIP_MS:
-                live |= T_IMU
-        else:
-            self._imu_ms = 0
-        if sf & SF_IMU_EVENT:
-            warn |= W_IMU
-        p = meas[_M_PITCH]
-        if _UPRIGHT[st] and not sf & SF_IMU and (p > PITCH_MAX_MDEG or p < -PITCH_MAX_MDEG):
-            self._pitch_ms += 1
-            if self._pitch_ms > PITCH_MS:
-                live |= T_IMU
-        else:
-            self._pitch_ms = 0
-
-        # --- knees: lock verification, clutch and stepper faults --------------------------------
-        kl = meas[_M_KNEE_LOCKED]
-        kc = out[_O_KNEE_CMD]
-        self._knee_seen_locked |= kl & 3
-        for leg in range(2):
-            bit = 1 << leg
-            if (kc & bit) and not (kl & bit) and (self._knee_seen_locked & bit):
-                n = self._lock_ms[leg] + 1
-                self._lock_ms[leg] = n
-                if n > plan.lock_timeout_ms + _KNEE_LOCK_SLACK_MS:
-                    live |= T_KNEE_LOCK
-            else:
-                self._lock_ms[leg] = 0
-        if sf & (SF_KNEE_LOCK_L | SF_KNEE_LOCK_R):
-            live |= T_KNEE_LOCK
-        if sf & (SF_KNEE_DRV_L | SF_KNEE_DRV_R):
-            live |= T_KNEE_DRV
-        if sf & SF_KNEE_WARN:
-            warn |= W_KNEE
-        if st == F.FAULT and fsm.fault_reason == F.FAULT_KNEE_TIMEOUT and not self.trips:
+        s[_S_ST] = st
+        s[_S_ENV_LO] = plan.walk_lo_mdeg - ENVELOPE_MARGIN_MDEG
+        s[_S_ENV_HI] = plan.walk_hi_mdeg + ENVELOPE_MARGIN_MDEG
+        s[_S_LOCK_LIM] = plan.lock_timeout_ms + _KNEE_LOCK_SLACK_MS
+        if st == _ST_FAULT and not self.trips and fsm.fault_reason == _FAULT_KNEE_TIMEOUT:
             self._raise(T_KNEE_LOCK, fsm.fault_from, -1, 0)   # the FSM tripped on its own
-
-        # --- tick time ----------------------------------------------------------------------------
-        us = meas[_M_TICK_US]
-        if self._ov_t > 0:
-            self._ov_t -= 1
-            if self._ov_t == 0:
-                self._ov_n = 0
-        if us > OVERRUN_US:
-            warn |= W_OVERRUN
-            self.overruns += 1
-            if self._ov_n == 0:
-                self._ov_t = OVERRUN_WINDOW
-            self._ov_n += 1
-            if us >= MISSED_US or self._ov_n >= OVERRUNS_TRIP:
-                live |= T_OVERRUN
-                vval = us
-
-        # --- smart battery ------------------------------------------------------------------------
-        pct = meas[_M_BATTERY_PCT]
-        if sf & SF_BATT_LINK:
-            warn |= W_BATT_LINK
-        else:
-            if 0 <= pct < BATT_LOW_PCT:
-                warn |= W_LOW_BATT
-            if 0 <= pct < BATT_CRIT_PCT:
-                live |= T_BATTERY
-            t = meas[_M_BATT_TEMP]
-            if t > BATT_TEMP_MAX_DC or t < BATT_TEMP_MIN_DC:
-                live |= T_BATTERY
-        if sf & SF_BATT_ALARM:
-            live |= T_BATTERY
-        low = warn & (W_LOW_BATT | W_BATT_LINK)
-        if low and not self._low_was:
-            self.cue = _CUE_LOW_BATTERY
-        self._low_was = low
-
-        # --- links and log ------------------------------------------------------------------------
-        if sf & SF_PILOT:
-            warn |= W_PILOT
-            if self._pilot_was_ok:
-                self.cue = _CUE_PILOT_LOST
-            self._pilot_was_ok = 0
-        else:
-            self._pilot_was_ok = 1
-        if sf & SF_LINK_ERR:
-            warn |= W_LINK
-        if sf & SF_LOG:
-            warn |= W_LOG
-        if sf & SF_CAN_WARN:
-            warn |= W_CAN
-
-        # --- latch, decide ------------------------------------------------------------------------
-        if live & ~self.trips:         # (the test _raise() starts with: no call on quiet ticks)
-            self._raise(live, st, vleg, vval)
-        live |= self._post_live
-        self.live = live
-        self.warn = warn | self.params_note
-        self.warn_seen |= warn
-        self.torque_off = toff
-        trips = self.trips
-        fault = 0
-        stop = 0
-        if trips:
-            if (trips & IMMEDIATE) or imm or not _ACTIVE[st]:
-                fault = 1
-            else:
-                stop = 1                   # deferred: finish the step, FAULT when static
-        if warn & W_PILOT or low:
-            stop = 1                       # finish the current step, no continuous walking
-        self.stop = stop
-        self.block_walk = 1 if (trips or low) else 0
-        self.fault = fault
+        s[_S_TRIPS] = self.trips
+        r = pre_checks(meas, out, s, _K)
+        if r:
+            self._pre_rare(r, st)
+        self.torque_off = s[_S_TOFF]
+        self.stop = s[_S_STOP]
         # --- pilot-side reset: backward held in FAULT -----------------------------------------
-        if st == F.FAULT and self.back_held and not self.fwd_held:
+        if st == _ST_FAULT and self.back_held and not self.fwd_held:
             self._back_ms += 1
             if self._back_ms == RESET_HOLD_MS and self._reset_phase == 0:
                 self._reset_phase = 1
         else:
             self._back_ms = 0
-        return fault
+        return s[_S_FAULT]
+
+    def _pre_rare(self, r, st):
+        # pre_checks asked for an overrun count, a cue or a latch (in the order the checks ran:
+        # a new first trip's cue wins over the battery and pilot cues)
+        if r & _R_OVERRUN:
+            self.overruns += 1
+        if r & _R_CUE_LOW:
+            self.cue = _CUE_LOW_BATTERY
+        if r & _R_CUE_PILOT:
+            self.cue = _CUE_PILOT_LOST
+        if r & _R_NEW:
+            s = self._s
+            self._raise(s[_S_RAW], st, s[_S_VLEG], s[_S_VVAL])
 
     def _clear(self):
         self._clear_req = 0
         self.trips = 0
-        self.warn_seen = 0
         self.first_code = 0
         self.first_tick = -1
         self.first_state = -1
         self.first_leg = -1
         self.first_value = 0
-        self.use_drive = 0
-        self._post_live = 0
+        s = self._s
+        s[_S_SEEN] = 0
+        s[_S_USE_DRIVE] = 0
+        s[_S_POST_LIVE] = 0
+        s[_S_OV_N] = 0
         for leg in range(2):
-            self._jumps[leg] = 0
-            self._xc_ms[leg] = 0
-            self._track_ms[leg] = 0
-            self._env_ms[leg] = 0
-            self._tqf_ms[leg] = 0
-            self._sat_ms[leg] = 0
-            self._lock_ms[leg] = 0
-            self._ref_ok[leg] = 0
-        self._ov_n = 0
+            b = _S_LEG + leg * _S_LEGW
+            s[b + _L_JUMPS] = 0
+            s[b + _L_XC_MS] = 0
+            s[b + _L_TRACK_MS] = 0
+            s[b + _L_ENV_MS] = 0
+            s[b + _L_TQF_MS] = 0
+            s[b + _L_SAT_MS] = 0
+            s[b + _L_LOCK_MS] = 0
+            s[b + _L_REF_OK] = 0
         self._cleared = 1
 
     def capture_hold(self, out, meas):
@@ -692,45 +890,14 @@ class Supervisor:
 
     def post(self, out, ctl_flags, fsm):
         """After the controller, before actuate(): reference continuity, torque saturation, the
-        knee-unlock cross-check (overrides out[O_KNEE_CMD]) and the one-shot cue."""
+        knee-unlock cross-check (overrides out[O_KNEE_CMD]) and the one-shot cue.  The checks
+        are post_checks (one kernel call)."""
+        s = self._s
         st = fsm.state
-        live = 0
-        i = self._tq_i
-        active = _ACTIVE[st]
-        prev_ref = self._prev_ref
-        ref_ok = self._ref_ok
-        tq = self._tq
-        sat_ms = self._sat_ms
-        for leg in range(2):
-            r = out[_O_REF_L + leg]
-            if active and ref_ok[leg]:
-                d = r - prev_ref[leg]
-                if d > REF_STEP_MAX_MDEG or d < -REF_STEP_MAX_MDEG:
-                    live |= T_TRAJ
-            prev_ref[leg] = r
-            ref_ok[leg] = 1
-            tq[leg * _TQ_RING + i] = out[_O_TAU_L + leg]
-            if (ctl_flags >> (8 * leg)) & 1:
-                n = sat_ms[leg] + 1
-                sat_ms[leg] = n
-                if n > SAT_MS:
-                    live |= T_TORQUE
-            else:
-                sat_ms[leg] = 0
-        self._tq_i = (i + 1) & _TQ_MASK
-        if self._tq_n < _TQ_RING:
-            self._tq_n += 1
-        # a knee may be commanded unlocked only where the seed unlocks it on purpose
-        kc = out[_O_KNEE_CMD]
-        allow = _SWING_UNLOCK[st]
-        if allow == 1:
-            allow = 1 << fsm.swing
-        bad = (~kc) & 3 & ~allow
-        if bad:
-            out[_O_KNEE_CMD] = kc | bad
-            live |= T_KNEE_GUARD
+        s[_S_PST] = st
+        s[_S_SWING] = fsm.swing
+        live = post_checks(out, s, _K, ctl_flags)
         if live & ~self.trips:
             self._raise(live, st, -1, 0)
-        self._post_live = live
         out[_O_CUE] = self.cue
         self.cue = 0

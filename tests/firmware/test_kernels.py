@@ -311,3 +311,56 @@ def test_tpdo2_plain_against_struct_and_viper_equals_plain():
                 vb = array("i", [-5, -5])
                 assert K.tpdo2_mdeg(d, k, pb, vb) == bad
                 assert list(pa) == list(pb) and list(va) == list(vb)
+
+
+def test_supervisor_check_tables():
+    # the kernels' constant table and the per-state bits against the named thresholds / tables
+    # (MicroPython drops underscore consts from a module: those are checked where they exist)
+    import sup_cases
+    from firmware.control import supervisor as S
+    from firmware.control import fsm as F
+
+    k = S._K
+    assert list(k[:29]) == [
+        S.HIP_MIN_MDEG, S.HIP_MAX_MDEG, S.ENC_STEP_MAX_MDEG, S.ENC_JUMPS_TRIP, S.LEARN_TICKS,
+        6, 8000000, S.XCHECK_MDEG, S.XCHECK_MS, S.IMU_TRIP_MS, S.PITCH_MAX_MDEG,
+        S.PITCH_MS, S.DRIVE_LINK_MS, S.REF_STEP_MAX_MDEG, S.TRACK_MAX_MDEG, S.TRACK_MS,
+        S.ENVELOPE_MS, S.TORQUE_FOLLOW_MNM, S.TORQUE_FOLLOW_MS, S.TORQUE_DRIVE_MAX_MNM, S.SAT_MS,
+        S.OVERRUN_US, S.MISSED_US, S.OVERRUNS_TRIP, S.OVERRUN_WINDOW, S.BATT_LOW_PCT,
+        S.BATT_CRIT_PCT, S.BATT_TEMP_MAX_DC, S.BATT_TEMP_MIN_DC]
+    assert len(k) == 32 + F.N_STATES
+    for st in range(F.N_STATES):
+        b = k[32 + st]
+        assert b == S._STATE_BITS[st]
+        assert b & 1 == S._UPRIGHT[st] and (b >> 1) & 1 == S._WALK[st]
+        assert (b >> 2) & 1 == S._ACTIVE[st] and b >> 3 == S._SWING_UNLOCK[st]
+    # the bits the viper source writes as numbers
+    assert (S.SF_DRIVE_LINK_L | S.SF_DRIVE_FAULT_L) == 0x280 and S.SF_BUS_OFF == 0x800
+    assert S.IMMEDIATE == 0x4FF4 and (S.W_LOW_BATT | S.W_BATT_LINK) == 0x006
+    if hasattr(S, "_S_WORDS"):                  # CPython: the private consts exist
+        assert S._LEARN_SHIFT == 6 and S._DIFF_CAP == 8000000 and S._K_STATE == 32
+        assert S._ST_FAULT == F.FAULT and S._FAULT_KNEE_TIMEOUT == F.FAULT_KNEE_TIMEOUT
+        assert S._S_LEG + S._L_LOCK_MS == 44 and S._S_TQ == 64
+        for name, v in sup_cases.LAYOUT.items():
+            assert getattr(S, name) == v, name
+    assert (S.pre_checks is K.sup_pre) == HAVE_VIPER
+    assert (S.post_checks is K.sup_post) == HAVE_VIPER
+    assert (K.sup_pre is not None) == HAVE_VIPER
+
+
+def test_supervisor_checks_viper_equals_plain():
+    # random ticks (sup_cases.py: drifting, jumping and out-of-range hips, drive disagreement,
+    # torque not following, sticky sensor flags, overruns, battery, every state, latched trips,
+    # the reset's clear), state carried on both sides; without viper the plain twin runs
+    # against itself (a smoke test of the generator)
+    import sup_cases
+    from firmware.control import supervisor as S
+
+    pre_k = K.sup_pre or S.pre_checks_plain
+    post_k = K.sup_post or S.post_checks_plain
+    union = 0
+    for seed in (1, 2, 3):
+        n, bad, seen = sup_cases.compare(3000, seed, pre_k, post_k)
+        assert bad == 0, (seed, bad)
+        union |= seen
+    assert union == 0x7FFF, hex(union)   # the inputs reached every trip condition of the checks
