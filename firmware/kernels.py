@@ -408,6 +408,7 @@ def sup_pre(meas: ptr32, out: ptr32, s: ptr32, k: ptr32) -> int:
     vval = 0
     toff = 0
     imm = 0
+    r = 0
     leg = 0
     while leg < 2:
         b = 32 + leg * 16
@@ -445,6 +446,7 @@ def sup_pre(meas: ptr32, out: ptr32, s: ptr32, k: ptr32) -> int:
                     s[b + 6] = sm >> k[5]
                     learned = 1
                     s[b + 5] = 1
+                    r |= 16                         # _R_SYNC
         off = (s[b + 6] ^ h) - h
         can_sub = 0
         if learned != 0 and drv_bad == 0:
@@ -592,7 +594,6 @@ def sup_pre(meas: ptr32, out: ptr32, s: ptr32, k: ptr32) -> int:
         live |= 0x0080                              # T_KNEE_DRV
     if sf & 0x20000:                                # SF_KNEE_WARN
         warn |= 0x400                               # W_KNEE
-    r = 0
     us = (meas[14] ^ h) - h
     ov_t = s[24]
     ov_n = s[23]
@@ -645,14 +646,6 @@ def sup_pre(meas: ptr32, out: ptr32, s: ptr32, k: ptr32) -> int:
     if (live | trips) != trips:
         r |= 1                                      # _R_NEW
     trips |= live
-    s[5] = live
-    s[6] = live | s[16]
-    s[7] = warn | s[14]
-    s[15] = s[15] | warn
-    s[8] = vleg
-    s[9] = vval
-    s[10] = toff
-    s[17] = use_drive
     fault = 0
     stop = 0
     if trips != 0:
@@ -662,12 +655,26 @@ def sup_pre(meas: ptr32, out: ptr32, s: ptr32, k: ptr32) -> int:
             stop = 1
     if (warn & 1) != 0 or low != 0:
         stop = 1
-    s[12] = stop
-    x = 0
+    blk = 0
     if trips != 0 or low != 0:
-        x = 1
-    s[13] = x
+        blk = 1
+    lv = live | s[16]
+    wn = warn | s[14]
+    seen = s[15] | warn
+    if (lv != s[6] or wn != s[7] or seen != s[15] or fault != s[11] or stop != s[12]
+            or blk != s[13] or toff != s[10] or use_drive != s[17]):
+        r |= 16                                     # _R_SYNC
+    s[5] = live
+    s[6] = lv
+    s[7] = wn
+    s[15] = seen
+    s[8] = vleg
+    s[9] = vval
+    s[10] = toff
+    s[17] = use_drive
     s[11] = fault
+    s[12] = stop
+    s[13] = blk
     return r
 
 @micropython.viper

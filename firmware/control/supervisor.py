@@ -17,7 +17,10 @@
 # Tick side (allocation-free, small ints only): pre(meas, out, fsm) before the FSM step, then
 # post(out, ctl_flags, fsm) after the controller.  Background: background(fsm, meas) (the reset),
 # note_params(source, slot_reasons).  The thresholds that follow the therapist's parameters
-# (walking envelope, knee-lock time) are read from fsm.plan, the running set.
+# (walking envelope, knee-lock time) are read from fsm.plan, the running set.  The checks of
+# pre() and post() run as one kernel call each (pre_checks / post_checks, below the thresholds:
+# viper where the runtime has the native emitter, else the plain twins) on one state array;
+# Python keeps only the rare paths (latching a trip and its details, cues, the reset).
 #
 # Log word (SD record field `faults`, bits 0..29): trips latched since the last reset in bits
 # 0..14, warnings seen since the last reset in bits 15..25, the first trip's code (T index + 1)
@@ -199,7 +202,7 @@ _S_FAULT = const(11)      # out: the FSM's fault input
 _S_STOP = const(12)       # out: finish the step, then stop
 _S_BLOCK = const(13)      # out: refuse a new walk
 _S_NOTE = const(14)       # in: W_PARAMS from boot (note_params)
-_S_SEEN = const(15)       # warnings latched since the last reset
+_S_SEEN = const(15)       # warnings latched since the last reset (.warn_seen ORs it in)
 _S_POST_LIVE = const(16)  # post's trip conditions of the last tick
 _S_USE_DRIVE = const(17)  # bit leg: the drive position replaces the hip encoder (latched)
 _S_TQ_I = const(18)       # torque ring: next slot, number filled (up to _TQ_RING)
@@ -240,6 +243,9 @@ _R_NEW = const(1)         # a trip condition not latched yet: _raise()
 _R_CUE_LOW = const(2)     # low battery / battery link lost, onset: cue
 _R_CUE_PILOT = const(4)   # pilot link lost, onset: cue
 _R_OVERRUN = const(8)     # one tick over budget: count it
+_R_SYNC = const(16)       # a result changed (live, warn, new warn_seen bits, fault, stop,
+#                           block_walk, torque_off, use_drive) or an offset was learned: copy
+#                           them into the attributes
 
 # Per FSM state: bit 0 upright, bit 1 walk, bit 2 active, bits 3..4 the knees that may be
 # commanded unlocked (_SWING_UNLOCK).
@@ -286,6 +292,7 @@ def pre_checks_plain(meas, out, s, k):
     vval = 0
     toff = 0
     imm = 0
+    r = 0
 
     # --- hips: range, rate, learned offset, cross-check, substitution; drives; torque --------
     for leg in range(2):
@@ -324,6 +331,7 @@ def pre_checks_plain(meas, out, s, k):
                     s[b + _L_OFFSET] = sm >> _LEARN_SHIFT
                     learned = 1
                     s[b + _L_LEARNED] = 1
+                    r |= _R_SYNC
         off = s[b + _L_OFFSET]
         can_sub = learned and not drv_bad
         if can_sub and not enc_bad:
@@ -474,7 +482,6 @@ def pre_checks_plain(meas, out, s, k):
         warn |= W_KNEE
 
     # --- tick time ----------------------------------------------------------------------------
-    r = 0
     us = meas[_M_TICK_US]
     ov_t = s[_S_OV_T]
     ov_n = s[_S_OV_N]
@@ -533,14 +540,6 @@ def pre_checks_plain(meas, out, s, k):
     if live & ~trips:
         r |= _R_NEW
     trips |= live
-    s[_S_RAW] = live
-    s[_S_LIVE] = live | s[_S_POST_LIVE]
-    s[_S_WARN] = warn | s[_S_NOTE]
-    s[_S_SEEN] |= warn
-    s[_S_VLEG] = vleg
-    s[_S_VVAL] = vval
-    s[_S_TOFF] = toff
-    s[_S_USE_DRIVE] = use_drive
     fault = 0
     stop = 0
     if trips:
@@ -550,9 +549,25 @@ def pre_checks_plain(meas, out, s, k):
             stop = 1                   # deferred: finish the step, FAULT when static
     if warn & W_PILOT or low:
         stop = 1                       # finish the current step, no continuous walking
-    s[_S_STOP] = stop
-    s[_S_BLOCK] = 1 if (trips or low) else 0
+    blk = 1 if (trips or low) else 0
+    lv = live | s[_S_POST_LIVE]
+    wn = warn | s[_S_NOTE]
+    seen = s[_S_SEEN] | warn
+    if (lv != s[_S_LIVE] or wn != s[_S_WARN] or seen != s[_S_SEEN] or fault != s[_S_FAULT]
+            or stop != s[_S_STOP] or blk != s[_S_BLOCK] or toff != s[_S_TOFF]
+            or use_drive != s[_S_USE_DRIVE]):
+        r |= _R_SYNC
+    s[_S_RAW] = live
+    s[_S_LIVE] = lv
+    s[_S_WARN] = wn
+    s[_S_SEEN] = seen
+    s[_S_VLEG] = vleg
+    s[_S_VVAL] = vval
+    s[_S_TOFF] = toff
+    s[_S_USE_DRIVE] = use_drive
     s[_S_FAULT] = fault
+    s[_S_STOP] = stop
+    s[_S_BLOCK] = blk
     return r
 
 
@@ -619,8 +634,21 @@ def faults_names(word):
 class Supervisor:
     def __init__(self):
         self.trips = 0             # latched until reset
+        # The check results, copied from _s when one of them changes (_R_SYNC): plain attributes,
+        # because a property on the class would make every attribute store of the instance
+        # look through the class first (MicroPython's special-accessor path).
+        self.warn = 0              # live this tick
+        self.warn_seen = 0         # latched until reset
+        self.live = 0              # trip conditions present this tick (reset needs 0)
+        self.fault = 0             # what the FSM gets this tick (0/1)
         self.stop = 0              # walking must stop at the next static state
+        self.block_walk = 0        # refuse first_step / single_stance entries
         self.torque_off = 0        # bit leg: command 0 torque (no drive or no measurement)
+        self.use_drive = 0         # bit leg: the drive position replaces the hip encoder
+        self.params_note = 0       # W_PARAMS from boot (note_params)
+        self.learned = bytearray(2)        # per leg: the drive-vs-encoder offset is learned
+        self.offset = array("i", [0, 0])   # drive position - hip encoder, mdeg
+        self._plan = None          # the plan whose limits are in _s (see pre())
         self.cue = 0               # one-shot cue for this tick's actuate()
         self.ticks = 0
         self.first_code = 0        # T index + 1 of the first trip since the last reset
@@ -644,57 +672,6 @@ class Supervisor:
         self._clear_req = 0
         self._cleared = 0
 
-    # The results that only the background, gate_forward() and the tests read live in _s:
-    @property
-    def live(self):
-        """Trip conditions present this tick (the reset needs 0)."""
-        return self._s[_S_LIVE]
-
-    @property
-    def warn(self):
-        """Warnings live this tick."""
-        return self._s[_S_WARN]
-
-    @property
-    def warn_seen(self):
-        """Warnings latched until the reset."""
-        return self._s[_S_SEEN]
-
-    @warn_seen.setter
-    def warn_seen(self, v):
-        self._s[_S_SEEN] = v
-
-    @property
-    def fault(self):
-        """What the FSM got this tick (0/1)."""
-        return self._s[_S_FAULT]
-
-    @property
-    def block_walk(self):
-        """Refuse first_step / single_stance entries."""
-        return self._s[_S_BLOCK]
-
-    @property
-    def params_note(self):
-        """W_PARAMS from boot (note_params)."""
-        return self._s[_S_NOTE]
-
-    @property
-    def use_drive(self):
-        """Bit leg: the drive position replaces the hip encoder."""
-        return self._s[_S_USE_DRIVE]
-
-    @property
-    def learned(self):
-        """Per leg: the drive-vs-encoder offset is learned (1/0)."""
-        s = self._s
-        return (s[_S_LEG + _L_LEARNED], s[_S_LEG + _S_LEGW + _L_LEARNED])
-
-    @property
-    def offset(self):
-        """Per leg: drive position - hip encoder, mdeg (once learned)."""
-        s = self._s
-        return (s[_S_LEG + _L_OFFSET], s[_S_LEG + _S_LEGW + _L_OFFSET])
     # ================================================================== background
     def envelope(self, plan):
         """(lo, hi) mdeg: the walking envelope around the planned extremes of `plan` (the plan
@@ -717,9 +694,10 @@ class Supervisor:
             bad = 1
         if not newest_ok:
             bad = 1
-        self._s[_S_NOTE] = W_PARAMS if bad else 0
+        self.params_note = W_PARAMS if bad else 0
+        self._s[_S_NOTE] = self.params_note
         if bad:
-            self._s[_S_SEEN] |= W_PARAMS
+            self.warn_seen |= W_PARAMS
             self.cue = _CUE_REJECTED
         return bad
 
@@ -772,7 +750,7 @@ class Supervisor:
         return target, back ^ used
 
     def faults_word(self):
-        return (self.trips | (self._s[_S_SEEN] << WARN_SHIFT) | (self.first_code << FIRST_SHIFT))
+        return (self.trips | (self.warn_seen << WARN_SHIFT) | (self.first_code << FIRST_SHIFT))
 
     # ================================================================== tick
     def _raise(self, live, state, leg, value):
@@ -792,7 +770,7 @@ class Supervisor:
     def gate_forward(self, fwd_edge, state):
         """Refuse a new walk (first_step from standing, single_stance from static split stance)
         while the battery is low or a deferred trip waits.  Returns the edge to pass on."""
-        if fwd_edge and self._s[_S_BLOCK] and (state == F.STANDING or state == F.STATIC_SPLIT_STANCE):
+        if fwd_edge and self.block_walk and (state == F.STANDING or state == F.STATIC_SPLIT_STANCE):
             self.refused_walks += 1
             self.cue = _CUE_LOW_BATTERY if self.warn & (W_LOW_BATT | W_BATT_LINK) else _CUE_REJECTED
             return 0
@@ -810,27 +788,29 @@ class Supervisor:
         st = fsm.state
         # The running set's limits, read from the plan the FSM runs (the loop switches the plan
         # and everything derived from its set in one tick: docs/fsm.md).
+        # A plan is never rebuilt while it runs (the loop derives into the spare and swaps), so
+        # its limits are copied into _s once per plan object.
         plan = fsm.plan
+        if plan is not self._plan:
+            self._plan = plan
+            s[_S_ENV_LO] = plan.walk_lo_mdeg - ENVELOPE_MARGIN_MDEG
+            s[_S_ENV_HI] = plan.walk_hi_mdeg + ENVELOPE_MARGIN_MDEG
+            s[_S_LOCK_LIM] = plan.lock_timeout_ms + _KNEE_LOCK_SLACK_MS
         s[_S_ST] = st
-        s[_S_ENV_LO] = plan.walk_lo_mdeg - ENVELOPE_MARGIN_MDEG
-        s[_S_ENV_HI] = plan.walk_hi_mdeg + ENVELOPE_MARGIN_MDEG
-        s[_S_LOCK_LIM] = plan.lock_timeout_ms + _KNEE_LOCK_SLACK_MS
         if st == _ST_FAULT and not self.trips and fsm.fault_reason == _FAULT_KNEE_TIMEOUT:
             self._raise(T_KNEE_LOCK, fsm.fault_from, -1, 0)   # the FSM tripped on its own
         s[_S_TRIPS] = self.trips
         r = pre_checks(meas, out, s, _K)
         if r:
             self._pre_rare(r, st)
-        self.torque_off = s[_S_TOFF]
-        self.stop = s[_S_STOP]
         # --- pilot-side reset: backward held in FAULT -----------------------------------------
         if st == _ST_FAULT and self.back_held and not self.fwd_held:
             self._back_ms += 1
             if self._back_ms == RESET_HOLD_MS and self._reset_phase == 0:
                 self._reset_phase = 1
-        else:
+        elif self._back_ms:
             self._back_ms = 0
-        return s[_S_FAULT]
+        return self.fault
 
     def _pre_rare(self, r, st):
         # pre_checks asked for an overrun count, a cue or a latch (in the order the checks ran:
@@ -841,18 +821,33 @@ class Supervisor:
             self.cue = _CUE_LOW_BATTERY
         if r & _R_CUE_PILOT:
             self.cue = _CUE_PILOT_LOST
+        s = self._s
         if r & _R_NEW:
-            s = self._s
             self._raise(s[_S_RAW], st, s[_S_VLEG], s[_S_VVAL])
+        if r & _R_SYNC:
+            self.live = s[_S_LIVE]
+            self.warn = s[_S_WARN]
+            self.warn_seen |= s[_S_SEEN]
+            self.fault = s[_S_FAULT]
+            self.stop = s[_S_STOP]
+            self.block_walk = s[_S_BLOCK]
+            self.torque_off = s[_S_TOFF]
+            self.use_drive = s[_S_USE_DRIVE]
+            for leg in range(2):
+                b = _S_LEG + leg * _S_LEGW
+                self.learned[leg] = s[b + _L_LEARNED]
+                self.offset[leg] = s[b + _L_OFFSET]
 
     def _clear(self):
         self._clear_req = 0
         self.trips = 0
+        self.warn_seen = 0
         self.first_code = 0
         self.first_tick = -1
         self.first_state = -1
         self.first_leg = -1
         self.first_value = 0
+        self.use_drive = 0
         s = self._s
         s[_S_SEEN] = 0
         s[_S_USE_DRIVE] = 0
@@ -899,5 +894,7 @@ class Supervisor:
         live = post_checks(out, s, _K, ctl_flags)
         if live & ~self.trips:
             self._raise(live, st, -1, 0)
-        out[_O_CUE] = self.cue
-        self.cue = 0
+        c = self.cue
+        out[_O_CUE] = c
+        if c:
+            self.cue = 0

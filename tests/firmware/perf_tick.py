@@ -976,6 +976,12 @@ def kernels_equal():
                 or pa[1] != pb[1] or va[0] != vb[0] or va[1] != vb[1]):
             bad += 1
     out["tpdo2_mdeg"] = [4000, bad]
+    try:
+        from tests.firmware import sup_cases
+    except ImportError:
+        import sup_cases
+    n, bad, seen = sup_cases.compare(3000, 1, K.sup_pre, K.sup_post)
+    out["sup_pre_post"] = [n, bad]
     return out
 
 
