@@ -1270,6 +1270,12 @@ def kernels_equal():
         if list(ra) != list(rb):
             bad += 1
     out["gather_log"] = [500, bad]
+    try:
+        from tests.firmware import sup_cases
+    except ImportError:
+        import sup_cases
+    n, bad, seen = sup_cases.compare(3000, 1, K.sup_pre, K.sup_post)
+    out["sup_pre_post"] = [n, bad]
     return out
 
 
