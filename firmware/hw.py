@@ -641,11 +641,6 @@ class DriverHw:
         return problems
 
     # ------------------------------------------------------------------ BLE app handler
-    @property
-    def param_seq(self):
-        """Sequence number of the newest accepted set (the loop owns it)."""
-        return self.loop.staged_seq
-
     def on_get_params(self):
         return (self.loop.staged_seq, self.loop.values)
 

@@ -137,7 +137,7 @@ class Controller:
         io[IO_VMEAS] = vmeas
         return self.kernel(io, self.thermal_e, self.thermal_limit, self.last)
 
-    @property
+    # a method, not a property: a property slows every instance store of the class (loop.py)
     def flags(self):
         """F_* bits of the last torque() per leg: leg L in bits 0-7, leg R in bits 8-15."""
         return self.io[IO_FLAGS]

@@ -215,7 +215,9 @@ class Loop:
         self._pending_plan = spare
         return []
 
-    @property
+    # A method, not a property: one property on a class makes every instance attribute store
+    # look the name up in the class first (MicroPython objtype.c), ~700 instead of ~120
+    # instructions per store on the M4, and the tick stores many attributes of the loop.
     def staged(self):
         """1 while an accepted set waits for its commit point."""
         return 1 if self._pending_plan >= 0 else 0

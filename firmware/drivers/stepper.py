@@ -438,10 +438,6 @@ class TMC5130:
         self.move_ms = 0
         self._settle = _SETTLE
 
-    @property
-    def locked(self):
-        return self.lock_state == LOCKED
-
     def clear_seen(self):
         self.flags_seen = self.flags
 

@@ -12,7 +12,7 @@ R = C.RIGHT
 
 
 def _leg_flags(c, leg):
-    return (c.flags >> (C.FLAG_SHIFT * leg)) & 0xFF
+    return (c.flags() >> (C.FLAG_SHIFT * leg)) & 0xFF
 
 
 def _ref_torque_mnm(kp, kd, ref, vref, meas, vmeas):

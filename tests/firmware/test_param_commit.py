@@ -25,7 +25,7 @@ def test_push_mid_first_step_runs_only_from_static_split_stance():
     stand_up(lp, hw)
     assert lp.stage_params(_with(lp, max_hip_flexion_deg=40, first_step_flexion_extra_deg=15)) == []
     run_n(lp, 1)
-    assert lp.running_seq == lp.staged_seq == 1 and lp.staged == 0
+    assert lp.running_seq == lp.staged_seq == 1 and lp.staged() == 0
     high = lp.fsm.plan
     assert high.walk_hi_mdeg == 55000
     hw.push(L.EV_FWD_PRESS)
@@ -33,7 +33,7 @@ def test_push_mid_first_step_runs_only_from_static_split_stance():
     run_n(lp, 50)
     hw.push(L.EV_FWD_RELEASE)
     assert lp.stage_params(_with(lp, max_hip_flexion_deg=20, first_step_flexion_extra_deg=0)) == []
-    assert lp.staged == 1 and lp.staged_seq == 2 and lp.running_seq == 1
+    assert lp.staged() == 1 and lp.staged_seq == 2 and lp.running_seq == 1
     assert lp.commit_states & (1 << F.STATIC_SPLIT_STANCE)
     peak = 0
     while lp.fsm.state == F.FIRST_STEP:
@@ -48,7 +48,7 @@ def test_push_mid_first_step_runs_only_from_static_split_stance():
     lp.tick()                                # the first tick that starts in the commit point
     assert lp.running_seq == 2 and lp.fsm.plan.walk_hi_mdeg == 20000 + 0
     assert lp.fsm.plan.values[P.P_MAX_HIP_FLEXION_DEG] == 20000
-    assert lp.staged == 0 and lp.commit_states == 0 and lp.fsm.state != F.FAULT
+    assert lp.staged() == 0 and lp.commit_states == 0 and lp.fsm.state != F.FAULT
 
 
 def test_standing_set_point_waits_for_a_state_that_keeps_its_posture():
@@ -109,7 +109,7 @@ def test_refused_candidate_changes_nothing_and_commit_allocates_nothing():
     bad = _with(lp, max_hip_flexion_deg=30)
     bad[P.P_MAX_HIP_FLEXION_DEG] = 45000
     assert lp.stage_params(bad) != []
-    assert lp.staged_seq == seq and list(lp.values) == vals and lp.staged == 1
+    assert lp.staged_seq == seq and list(lp.values) == vals and lp.staged() == 1
     # the commit itself happens inside a heap-locked tick
     heap_lock()
     try:
@@ -120,4 +120,4 @@ def test_refused_candidate_changes_nothing_and_commit_allocates_nothing():
         lp.tick()
     finally:
         heap_unlock()
-    assert lp.running_seq == seq and lp.staged == 0
+    assert lp.running_seq == seq and lp.staged() == 0

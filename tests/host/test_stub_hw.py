@@ -139,12 +139,12 @@ def test_set_params_applies_all_or_nothing_and_counts_the_generation(seated_sess
     ack = PR.parse_set_ack(body)
     assert ack["result"] == PR.ACK_APPLIED and ack["param_seq"] == 1
     assert ack["echo"] == [(pid, new)]
-    assert s.loop.values[pid] == new and s.hw.param_seq == 1
+    assert s.loop.values[pid] == new and s.loop.staged_seq == 1
     # an out-of-range value is refused and changes nothing
     t, body = app.request(PR.T_SET_PARAMS, PR.set_params_body([(pid, P.TABLE[pid][5] + 1)]))
     assert t == PR.T_NAK
     assert PR.parse_nak(body)[2] == [(pid, P.R_ABOVE_MAX)]
-    assert s.loop.values[pid] == new and s.hw.param_seq == 1
+    assert s.loop.values[pid] == new and s.loop.staged_seq == 1
     # the stack keeps running fault-free on the new plan
     s.run(500)
     assert s.loop.fault_bits == 0 and s.hw.sensor_flags == 0
