@@ -789,12 +789,18 @@ sup_pre = None
 sup_post = None
 
 if HAVE_VIPER:
-    from array import array
+    try:
+        # A board build that froze the kernels as native code (host_tools/fw.py generates the
+        # module from the source below; docs/deploy.md): their code is in flash, not heap.
+        from firmware import kernels_native as _frozen
+        _ns = _frozen.__dict__
+    except ImportError:
+        from array import array
 
-    from firmware.fixed import ATAN_TAB
+        from firmware.fixed import ATAN_TAB
 
-    _ns = {"_ATAN_TAB": array("i", ATAN_TAB)}   # the one CORDIC table, as a buffer for ptr32
-    exec(_VIPER_SOURCE, _ns)
+        _ns = {"_ATAN_TAB": array("i", ATAN_TAB)}   # the one CORDIC table, as a buffer for ptr32
+        exec(_VIPER_SOURCE, _ns)
     parity_even = _ns["parity_even"]
     angle_word = _ns["angle_word"]
     counts_mdeg = _ns["counts_mdeg"]

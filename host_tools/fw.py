@@ -89,6 +89,42 @@ def sources(src):
     return [p.relative_to(src.parent) for p in files]
 
 
+NATIVE_KERNELS = "firmware/kernels_native.py"   # frozen name of the kernels as native code
+
+
+def native_kernels_source(src=None):
+    """The module a frozen board build carries as firmware.kernels_native: firmware/kernels.py's
+    viper source as real @micropython.viper functions.  Frozen with the port's -march, the
+    kernels are native code in flash; compiled at import (firmware/kernels.py exec) they take
+    ~20 KB of the board's heap (docs/performance.md 10.8).  It is generated, never part of
+    firmware/: a file with @micropython.viper compiles only with mpy-cross -march, and the
+    firmware stays one architecture-independent bytecode image."""
+    path = pathlib.Path(src or firmware_dir()) / "kernels.py"
+    text = path.read_text()
+    start = text.index('_VIPER_SOURCE = """') + len('_VIPER_SOURCE = """')
+    body = text[start:text.index('"""', start)]
+    return "\n".join([
+        "# Generated from firmware/kernels.py _VIPER_SOURCE by host_tools/fw.py (do not edit):",
+        "# the tick's viper kernels, frozen as native code (docs/deploy.md).",
+        "import micropython",
+        "from array import array",
+        "",
+        "from firmware.fixed import ATAN_TAB",
+        "",
+        "_ATAN_TAB = array(\"i\", ATAN_TAB)   # the one CORDIC table, as a buffer for ptr32",
+        body,
+    ])
+
+
+def write_native_kernels(out_dir, src=None):
+    """Write out_dir/native/firmware/kernels_native.py; returns the base path for the manifest."""
+    base = pathlib.Path(out_dir) / "native"
+    target = base / NATIVE_KERNELS
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(native_kernels_source(src))
+    return base
+
+
 def manifest_text(src, out_dir):
     """manifest.py for a board build: the port's own frozen modules plus the firmware package,
     frozen from source so the board build's own mpy-cross (matching its bytecode version)
@@ -109,6 +145,11 @@ def manifest_text(src, out_dir):
         "",
         "# the firmware package: firmware/**/*.py, imported as firmware.*",
         'package("firmware", base_path=%r)' % base,
+        "",
+        "# the viper kernels as native code in flash (generated beside this file by phoenix fw",
+        "# build; the board's mpy-cross -march compiles them): firmware/kernels.py imports them",
+        "# instead of compiling its viper source into the heap",
+        'module(%r, base_path="native")' % NATIVE_KERNELS,
         "",
     ])
 
@@ -149,6 +190,7 @@ def build(src, out_dir, arch, opt=None, log=progress):
     if failures:
         raise UsageError("mpy-cross failed on %d file(s): %s" % (len(failures),
                                                                  "; ".join(failures)))
+    write_native_kernels(out_dir, src)
     (out_dir / "manifest.py").write_text(manifest_text(src, out_dir))
     return results
 

@@ -80,6 +80,10 @@ def frozen_manifest(out, root=ROOT):
     man = out.parent / (out.name + "-manifest.py")
     lines = ["module(%r, base_path=%r)" % ("hil_bench/__init__.py", str(root))]
     lines += ["package(%r, base_path=%r)" % (pkg, str(root)) for pkg in FROZEN_PACKAGES]
+    # the viper kernels frozen as native code (flash, not heap), as `phoenix fw build` does
+    from host_tools import fw
+    native = fw.write_native_kernels(out.parent / (out.name + "-native"), root / "firmware")
+    lines.append("module(%r, base_path=%r)" % (fw.NATIVE_KERNELS, str(native)))
     man.write_text("\n".join(lines) + "\n")
     return man
 
