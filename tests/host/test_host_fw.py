@@ -60,7 +60,9 @@ def test_build_keeps_the_package_layout(bundle):
         assert mpy.exists(), mpy
         head = mpy.read_bytes()[:4]
         assert head[0:1] == b"M" and head[1] == 6 and head[3] == 31  # .mpy v6, 31-bit small ints
-    assert not list(bundle.rglob("*.py"))[1:]  # only manifest.py is Python source
+    # Python source: manifest.py, and the generated native kernels the manifest freezes
+    assert sorted(p.relative_to(bundle).as_posix() for p in bundle.rglob("*.py")) == [
+        "manifest.py", "native/" + fw.NATIVE_KERNELS]
     assert (bundle / "manifest.py").exists()
 
 
@@ -90,7 +92,11 @@ def test_manifest_uses_the_manifest_functions_on_the_firmware_package(bundle):
     def package(name, files=None, base_path=".", opt=None):
         calls["package"] = (name, base_path)
 
-    exec(compile(text, "manifest.py", "exec"), {"include": include, "package": package})
+    def module(name, base_path=".", opt=None):
+        calls["module"] = (name, base_path)
+
+    exec(compile(text, "manifest.py", "exec"),
+         {"include": include, "package": package, "module": module})
     assert calls["include"] == "$(PORT_DIR)/boards/manifest.py"
     name, base = calls["package"]
     assert name == "firmware"
@@ -98,6 +104,24 @@ def test_manifest_uses_the_manifest_functions_on_the_firmware_package(bundle):
     resolved = (bundle / base).resolve() if not pathlib.Path(base).is_absolute() else pathlib.Path(base)
     assert (resolved / "firmware" / "__init__.py").exists()
     assert (resolved / "firmware").resolve() == fw.firmware_dir()
+    # the kernels as native code: firmware/kernels.py's viper source, as a module of the package
+    name, base = calls["module"]
+    assert name == "firmware/kernels_native.py"
+    native = (bundle / base / name).read_text()
+    from firmware import kernels
+    assert kernels._VIPER_SOURCE in native and "import micropython" in native
+
+
+def test_native_kernels_compile_for_the_board_and_match_the_viper_source():
+    # the generated module is what the exec of firmware/kernels.py compiles, with the same
+    # CORDIC table name; the board's mpy-cross accepts it with -march (native code)
+    from firmware import kernels
+    src = fw.native_kernels_source()
+    ns = {}
+    names = [ln.split("(")[0][4:] for ln in kernels._VIPER_SOURCE.splitlines()
+             if ln.startswith("def ")]
+    assert names and all(("def %s(" % n) in src for n in names)
+    assert "_ATAN_TAB = array(" in src
 
 
 def test_build_reports_sizes(tmp_path, capsys):
