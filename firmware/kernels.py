@@ -235,42 +235,197 @@ def pd_torque(io: ptr32, thermal_e: ptr32, thermal_limit: ptr32, last: ptr32) ->
     return tq
 
 @micropython.viper
-def tpdo2_mdeg(d: ptr8, k: ptr32, pos: ptr32, vel: ptr32) -> int:
-    # firmware/drivers/can_drive.py tpdo2_mdeg_plain step for step: TPDO2 = position, velocity
-    # (INTEGER32 each, little endian) -> mdeg, mdeg/s into pos[leg], vel[leg]; k = [num, den,
-    # lim, leg].  Returns bit 0 / bit 1 set where the position / velocity was out of range
-    # (that value is not written).
-    num = k[0]
-    den = k[1]
-    lim = k[2]
-    leg = k[3]
-    half = den >> 1
-    bad = 0
-    i = 0
-    while i < 2:
-        o = i * 4
-        b3 = d[o + 3]
-        if b3 >= 0x40 and b3 < 0xC0:
-            bad |= 1 << i
+def can_rx(st: ptr32, d: ptr8, cob: int, dlc: int) -> int:
+    # firmware/drivers/can_drive.py can_rx_plain step for step: one received frame; the TPDOs
+    # of a known node decoded into the state words st (offsets S_* there, as literals here),
+    # 0 returned for those and for other nodes' frames, leg + 1 for the drive's other frames.
+    # Every word read here is >= 0: no sign extension needed.
+    node = cob & 0x7F
+    if node == st[30]:
+        leg = 0
+    elif node == st[31]:
+        leg = 1
+    else:
+        return 0
+    fn = cob & 0x780
+    if fn == 0x180 and dlc >= 4:
+        sw = d[0] | (d[1] << 8)
+        st[0 + leg] = sw
+        # power_state(sw), FS §6
+        m = sw & 0x4F
+        if m == 0x00:
+            ps = 0
+        elif m == 0x40:
+            ps = 1
+        elif m == 0x0F:
+            ps = 6
+        elif m == 0x08:
+            ps = 7
         else:
-            hi = b3
-            if b3 & 0x80:
-                hi = b3 - 256
-            v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | (hi << 24)
-            if v > lim or v < 0 - lim:
-                bad |= 1 << i
+            m = sw & 0x6F
+            if m == 0x21:
+                ps = 2
+            elif m == 0x23:
+                ps = 3
+            elif m == 0x27:
+                ps = 4
+            elif m == 0x07:
+                ps = 5
             else:
-                v *= num
-                if v >= 0:
-                    v = (v + half) // den
+                ps = 8
+        st[2 + leg] = ps
+        p = d[2] | (d[3] << 8)
+        if p & 0x8000:
+            p -= 0x10000
+        lim = st[34]
+        if p > 0 - lim and p < lim:
+            p *= st[32]
+            den = st[33]
+            if p >= 0:
+                p = (p + (den >> 1)) // den
+            else:
+                p = 0 - ((0 - p + (den >> 1)) // den)
+        else:
+            p = 0
+        st[4 + leg] = p
+        if dlc >= 5:
+            m = d[4]
+            if m & 0x80:
+                m -= 256
+            st[6 + leg] = m
+        st[22 + leg] = st[22 + leg] | 1
+        st[12 + leg] = 0
+        return 0
+    if fn == 0x280 and dlc >= 8:
+        num = st[35]
+        den = st[36]
+        lim = st[37]
+        half = den >> 1
+        o = 0
+        while o < 8:
+            b3 = d[o + 3]
+            if b3 >= 0x40 and b3 < 0xC0:
+                st[16 + leg] = st[16 + leg] | 0x0800          # F_RANGE
+            else:
+                hi = b3
+                if b3 & 0x80:
+                    hi = b3 - 256
+                v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | (hi << 24)
+                if v > lim or v < 0 - lim:
+                    st[16 + leg] = st[16 + leg] | 0x0800
                 else:
-                    v = 0 - ((half - v) // den)
-                if i == 0:
-                    pos[leg] = v
-                else:
-                    vel[leg] = v
-        i += 1
-    return bad
+                    v *= num
+                    if v >= 0:
+                        v = (v + half) // den
+                    else:
+                        v = 0 - ((half - v) // den)
+                    if o == 0:
+                        st[8 + leg] = v
+                    else:
+                        st[10 + leg] = v
+            o += 4
+        st[22 + leg] = st[22 + leg] | 2
+        return 0
+    return leg + 1
+
+@micropython.viper
+def can_post(st: ptr32, sync_running: int, hb_timeout: int) -> int:
+    # firmware/drivers/can_drive.py can_post_plain step for step (both drives); every word read
+    # is >= 0
+    en = 0
+    if st[42] == 1:
+        en = 1
+    acc = 0
+    leg = 0
+    while leg < 2:
+        lf = st[16 + leg]
+        if sync_running:
+            got = st[22 + leg]
+            if got != 3:
+                lost = st[18 + leg]
+                if lost < 0x3FFFFFFF - 2:
+                    if (got & 1) == 0:
+                        lost += 1
+                    if (got & 2) == 0:
+                        lost += 1
+                    st[18 + leg] = lost
+                lf |= 0x0008                      # F_TPDO_MISSING
+            else:
+                lf &= ~0x0008
+        st[22 + leg] = 0
+        a = st[12 + leg]
+        if a < 0x3FFFFFFF:
+            a += 1
+            st[12 + leg] = a
+        if hb_timeout > 0:
+            h = st[14 + leg]
+            if h < 0x3FFFFFFF:
+                h += 1
+                st[14 + leg] = h
+            if h > hb_timeout and (lf & 0x0004) == 0:
+                lf |= 0x0004                      # F_HEARTBEAT_LOST
+                st[20 + leg] = st[20 + leg] + 1
+        ps = st[2 + leg]
+        if ps == 7 or ps == 6:
+            lf |= 0x0200                          # F_DRIVE_FAULT
+        else:
+            lf &= ~0x0200
+        st[16 + leg] = lf
+        if ps != 4 or (lf & 0x0604) != 0 or a > 5:
+            en = 0
+        acc |= lf
+        leg += 1
+    if en:
+        acc |= 0x1000000                          # EN_BIT
+    return acc
+
+@micropython.viper
+def rpdo_pack(st: ptr32, t0: int, t1: int, buf: ptr8) -> int:
+    # firmware/drivers/can_drive.py rpdo_pack_plain step for step; the torque clamp before the
+    # multiply keeps every product inside 30 bits, as in the twin
+    rest = 0
+    leg = 0
+    while leg < 2:
+        cw = st[28 + leg]
+        ps = st[2 + leg]
+        if cw == 0x10000:                         # CW_NONE
+            if st[42] != 0 and ps == 4 and st[24 + leg] == 0:
+                cw = 0x0F
+            else:
+                rest |= 1 << leg
+                leg += 1
+                continue
+        else:
+            st[28 + leg] = 0x10000
+        st[26 + leg] = cw
+        p = 0
+        if cw == 0x0F and ps == 4:
+            t = t1
+            if leg == 0:
+                t = t0
+            lim = st[40]
+            if t > lim:
+                t = lim
+            elif t < 0 - lim:
+                t = 0 - lim
+            p = t * st[38]
+            den = st[39]
+            if p >= 0:
+                p = (p + (den >> 1)) // den
+            else:
+                p = 0 - ((0 - p + (den >> 1)) // den)
+            mp = st[41]
+            if p > mp:
+                p = mp
+            elif p < 0 - mp:
+                p = 0 - mp
+        o = leg * 4
+        buf[o] = cw & 0xFF
+        buf[o + 1] = (cw >> 8) & 0xFF
+        buf[o + 2] = p & 0xFF
+        buf[o + 3] = (p >> 8) & 0xFF
+        leg += 1
+    return rest
 
 @micropython.viper
 def gather(dst: ptr32, src: ptr32, pairs: ptr8, n: int):
@@ -393,7 +548,9 @@ counts_mdeg = None
 spline_sample = None
 pd_torque = None
 gather = None
-tpdo2_mdeg = None
+can_rx = None
+can_post = None
+rpdo_pack = None
 pack_record = None
 atan2_mdeg = None
 
@@ -410,7 +567,9 @@ if HAVE_VIPER:
     spline_sample = _ns["spline_sample"]
     pd_torque = _ns["pd_torque"]
     gather = _ns["gather"]
-    tpdo2_mdeg = _ns["tpdo2_mdeg"]
+    can_rx = _ns["can_rx"]
+    can_post = _ns["can_post"]
+    rpdo_pack = _ns["rpdo_pack"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]
     _ns = None

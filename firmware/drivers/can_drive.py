@@ -161,51 +161,214 @@ def _gcd(a, b):
 
 
 # power_state() precomputed for every value of the statusword's low 7 bits (both FS §6 masks,
-# 0x4F and 0x6F, lie inside 0x7F): the tick looks the state up instead of calling it per TPDO1.
+# 0x4F and 0x6F, lie inside 0x7F): the plain twin looks the state up instead of calling it.
 _PS_OF_LOW7 = bytes([power_state(i) for i in range(128)])
 
+# ---------------------------------------------------------------------- the tick's state words
+# Everything the tick reads and writes lives in one array("i") (CanMaster._st), so that one
+# kernel call does a whole step (docs/performance.md §10.5).  Per-drive words are S_x + leg; the
+# public per-drive arrays (.statusword, .torque, .leg_flags, ...) are memoryviews of two words
+# each.  firmware/kernels.py uses these offsets as literals: the equality tests of
+# tests/firmware/test_kernels.py break if the two disagree.
+S_SW = const(0)         # statusword (TPDO1)
+S_PS = const(2)         # CiA 402 power state of the statusword
+S_TQ = const(4)         # torque actual, mN·m at the output
+S_MODE = const(6)       # 6061h modes of operation display
+S_POS = const(8)        # position actual, mdeg
+S_VEL = const(10)       # velocity actual, mdeg/s
+S_AGE = const(12)       # ticks since the last TPDO1
+S_HBA = const(14)       # ticks since the last heartbeat
+S_LF = const(16)        # leg_flags
+S_LOST = const(18)      # lost TPDOs
+S_HBL = const(20)       # heartbeat-lost events
+S_GOT = const(22)       # bit 0 TPDO1, bit 1 TPDO2 since the last SYNC
+S_FR = const(24)        # fault-reset sequencer step
+S_CW = const(26)        # controlword sent last
+S_CWX = const(28)       # controlword chosen by _controlword() for this tick, or CW_NONE
+S_NODE = const(30)      # node ids
+S_FB_NUM = const(32)    # feedback torque: mN·m = permille * num / den, |permille| < lim
+S_FB_DEN = const(33)
+S_FB_LIM = const(34)
+S_P_NUM = const(35)     # position / velocity: mdeg = units * num / den, |units| <= lim
+S_P_DEN = const(36)
+S_P_LIM = const(37)
+S_TQ_NUM = const(38)    # command: permille = mN·m * num / den, |mN·m| <= cmd lim, |permille| <= max
+S_TQ_DEN = const(39)
+S_CMD_LIM = const(40)
+S_MAXP = const(41)
+S_ENREQ = const(42)     # enable_req
+S_WORDS = const(43)
+CW_NONE = const(0x10000)   # S_CWX: no sequencer decision, the kernel takes the steady state
+EN_BIT = const(0x1000000)  # can_post's result: all drives enabled (above every flag bit)
 
-def tpdo2_mdeg_plain(d, k, pos, vel):
-    """TPDO2 (FS §7: position actual 6064h, velocity actual 606Ch, INTEGER32 each, little
-    endian) in d[0..7] -> pos[leg] mdeg, vel[leg] mdeg/s, with k = [num, den, lim, leg] (units *
-    num / den, rounded half away from zero).  A value outside +-lim (or whose top byte would not
-    fit a 31-bit small int once shifted: checked first) is not written; returns bit 0 / bit 1 for
-    those.  Plain twin of kernels.tpdo2_mdeg."""
-    num = k[0]
-    den = k[1]
-    lim = k[2]
-    leg = k[3]
-    half = den >> 1
-    bad = 0
-    i = 0
-    while i < 2:
-        o = i * 4
-        b3 = d[o + 3]
-        if 0x40 <= b3 < 0xC0:
-            bad |= 1 << i
+
+def can_rx_plain(st, d, cob, dlc):
+    """One received frame (COB-ID cob, dlc bytes in d).  A TPDO1 (FS §5: statusword, torque
+    actual per mille INTEGER16, modes display INTEGER8) or TPDO2 (position, velocity actual,
+    INTEGER32 each) of a known node is decoded into st; returns 0 for those and for frames of
+    other nodes, leg + 1 for the other frames of a drive (CanMaster._dispatch).  Scaling rounds
+    half away from zero; a torque outside +-lim reads 0, a position / velocity outside +-lim (or
+    whose top byte would not fit a 31-bit small int once shifted: checked first) is not written
+    and sets F_RANGE.  Plain twin of kernels.can_rx."""
+    node = cob & 0x7F
+    if node == st[S_NODE]:
+        leg = 0
+    elif node == st[S_NODE + 1]:
+        leg = 1
+    else:
+        return 0
+    fn = cob & 0x780
+    if fn == COB_TPDO1 and dlc >= 4:
+        sw = d[0] | (d[1] << 8)
+        st[S_SW + leg] = sw
+        st[S_PS + leg] = _PS_OF_LOW7[sw & 0x7F]
+        p = d[2] | (d[3] << 8)
+        if p & 0x8000:
+            p -= 0x10000
+        lim = st[S_FB_LIM]
+        if -lim < p < lim:
+            p *= st[S_FB_NUM]
+            den = st[S_FB_DEN]
+            p = (p + (den >> 1)) // den if p >= 0 else -((-p + (den >> 1)) // den)
         else:
-            v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | ((b3 - 256 if b3 & 0x80 else b3) << 24)
-            if v > lim or v < -lim:
-                bad |= 1 << i
+            p = 0
+        st[S_TQ + leg] = p
+        if dlc >= 5:
+            m = d[4]
+            st[S_MODE + leg] = m - 256 if m & 0x80 else m
+        st[S_GOT + leg] |= 1
+        st[S_AGE + leg] = 0
+        return 0
+    if fn == COB_TPDO2 and dlc >= 8:
+        num = st[S_P_NUM]
+        den = st[S_P_DEN]
+        lim = st[S_P_LIM]
+        half = den >> 1
+        o = 0
+        while o < 8:
+            b3 = d[o + 3]
+            if 0x40 <= b3 < 0xC0:
+                st[S_LF + leg] |= F_RANGE      # the value out of range keeps its last value
             else:
-                v *= num
-                v = (v + half) // den if v >= 0 else -((half - v) // den)
-                if i == 0:
-                    pos[leg] = v
+                v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | ((b3 - 256 if b3 & 0x80 else b3) << 24)
+                if v > lim or v < -lim:
+                    st[S_LF + leg] |= F_RANGE
                 else:
-                    vel[leg] = v
-        i += 1
-    return bad
+                    v *= num
+                    st[(S_POS if o == 0 else S_VEL) + leg] = (
+                        (v + half) // den if v >= 0 else -((half - v) // den))
+            o += 4
+        st[S_GOT + leg] |= 2
+        return 0
+    return leg + 1
 
 
-tpdo2_mdeg = _K.tpdo2_mdeg or tpdo2_mdeg_plain
+def can_post_plain(st, sync_running, hb_timeout):
+    """Per-drive bookkeeping after the receive loop, both drives: TPDO loss (when a SYNC went
+    out last tick and the master runs), TPDO1 age, heartbeat age and loss (hb_timeout > 0),
+    drive fault.  Returns the ORed leg_flags, plus EN_BIT when both drives are enabled
+    (Operation enabled, no link / fault / reset bit, statusword younger than STALE_MS) and
+    enabling is requested.  Plain twin of kernels.can_post."""
+    en = st[S_ENREQ] == 1
+    acc = 0
+    leg = 0
+    while leg < 2:
+        lf = st[S_LF + leg]
+        if sync_running:
+            got = st[S_GOT + leg]
+            if got != 3:
+                lost = st[S_LOST + leg]
+                if lost < _LIM30 - 2:   # counters stay small ints
+                    if not got & 1:
+                        lost += 1
+                    if not got & 2:
+                        lost += 1
+                    st[S_LOST + leg] = lost
+                lf |= F_TPDO_MISSING
+            else:
+                lf &= ~F_TPDO_MISSING
+        st[S_GOT + leg] = 0
+        a = st[S_AGE + leg]
+        if a < _LIM30:
+            a += 1
+            st[S_AGE + leg] = a
+        # heartbeat consumer: from NMT start on (the producer 1017h is configured by then)
+        if hb_timeout > 0:
+            h = st[S_HBA + leg]
+            if h < _LIM30:
+                h += 1
+                st[S_HBA + leg] = h
+            if h > hb_timeout and not lf & F_HEARTBEAT_LOST:
+                lf |= F_HEARTBEAT_LOST
+                st[S_HBL + leg] += 1
+        ps = st[S_PS + leg]
+        if ps == PS_FAULT or ps == PS_FAULT_REACTION_ACTIVE:
+            lf |= F_DRIVE_FAULT
+        else:
+            lf &= ~F_DRIVE_FAULT
+        st[S_LF + leg] = lf
+        if (ps != PS_OPERATION_ENABLED or lf & (F_HEARTBEAT_LOST | F_DRIVE_FAULT | F_DRIVE_RESET)
+                or a > STALE_MS):
+            en = False
+        acc |= lf
+        leg += 1
+    if en:
+        acc |= EN_BIT
+    return acc
 
 
-def _div_round(a, b):
-    """round(a / b) half away from zero, b > 0, ints only."""
-    if a >= 0:
-        return (a + (b >> 1)) // b
-    return -((-a + (b >> 1)) // b)
+def rpdo_pack_plain(st, t0, t1, buf):
+    """RPDO1 payloads (FS §5: controlword, target torque per mille INTEGER16, little endian) of
+    both drives into buf[0..3] and buf[4..7], t0 / t1 the torques in mN·m.  The controlword is
+    st[S_CWX + leg] when the sequencer chose one (reset to CW_NONE here), else the steady state
+    (enabling requested, Operation enabled, no fault reset pending): Enable operation.  A drive
+    in neither case is left alone and its bit (1 << leg) set in the result: the caller runs
+    _controlword() for it and calls again.  The torque is sent only with Enable operation to an
+    enabled drive (else 0): clamped to +-cmd lim, scaled and rounded half away from zero,
+    clamped to +-max permille.  Plain twin of kernels.rpdo_pack."""
+    rest = 0
+    leg = 0
+    while leg < 2:
+        cw = st[S_CWX + leg]
+        ps = st[S_PS + leg]
+        if cw == CW_NONE:
+            if st[S_ENREQ] and ps == PS_OPERATION_ENABLED and not st[S_FR + leg]:
+                cw = CW_ENABLE_OPERATION
+            else:
+                rest |= 1 << leg
+                leg += 1
+                continue
+        else:
+            st[S_CWX + leg] = CW_NONE
+        st[S_CW + leg] = cw
+        p = 0
+        if cw == CW_ENABLE_OPERATION and ps == PS_OPERATION_ENABLED:
+            t = t0 if leg == 0 else t1
+            lim = st[S_CMD_LIM]
+            if t > lim:
+                t = lim
+            elif t < -lim:
+                t = -lim
+            p = t * st[S_TQ_NUM]
+            den = st[S_TQ_DEN]
+            p = (p + (den >> 1)) // den if p >= 0 else -((-p + (den >> 1)) // den)
+            mp = st[S_MAXP]
+            if p > mp:
+                p = mp
+            elif p < -mp:
+                p = -mp
+        o = leg * 4
+        buf[o] = cw & 0xFF
+        buf[o + 1] = (cw >> 8) & 0xFF
+        buf[o + 2] = p & 0xFF
+        buf[o + 3] = (p >> 8) & 0xFF
+        leg += 1
+    return rest
+
+
+can_rx = _K.can_rx or can_rx_plain
+can_post = _K.can_post or can_post_plain
+rpdo_pack = _K.rpdo_pack or rpdo_pack_plain
 
 
 class CanMaster:
@@ -231,8 +394,10 @@ class CanMaster:
         self._rxbuf = bytearray(8)
         self._rxmv = memoryview(self._rxbuf)
         self._rx = [0, False, 0, self._rxmv]
-        # transmit buffers
-        self._rpdo = [bytearray(4), bytearray(4)]
+        # transmit buffers: both RPDO1 payloads in one buffer (one rpdo_pack call), sent as views
+        self._rpdo_buf = bytearray(8)
+        mv = memoryview(self._rpdo_buf)
+        self._rpdo = [mv[0:4], mv[4:8]]
         self._rpdo_id = array("i", [COB_RPDO1 + node_ids[0], COB_RPDO1 + node_ids[1]])
         self._sync = bytearray(0)
         # heartbeat producer of the master (FS §3): the drives' 1016h consumer watches it
@@ -247,26 +412,36 @@ class CanMaster:
         self._sdo_resp = bytearray(8)
         self._sdo_got = 0
         self._sdo_leg = -1
-        # per-drive feedback (hip output side) and state
-        self.pos_mdeg = array("i", [0, 0])
-        self.vel = array("i", [0, 0])          # mdeg/s
-        self.torque = array("i", [0, 0])       # mN·m
-        self.statusword = array("i", [0, 0])
-        self.pstate = array("i", [PS_UNKNOWN, PS_UNKNOWN])
-        self.mode = array("i", [0, 0])         # 6061h from TPDO1
+        # per-drive feedback (hip output side) and state: two words each of the state array
+        # (S_*), the kernels' view; the public arrays are views of it
+        st = array("i", [0] * S_WORDS)
+        self._st = st
+        st[S_NODE] = node_ids[0]
+        st[S_NODE + 1] = node_ids[1]
+        st[S_CWX] = CW_NONE
+        st[S_CWX + 1] = CW_NONE
+        mv = memoryview(st)
+        self.statusword = mv[S_SW:S_SW + 2]
+        self.pstate = mv[S_PS:S_PS + 2]
+        self.torque = mv[S_TQ:S_TQ + 2]        # mN·m
+        self.mode = mv[S_MODE:S_MODE + 2]      # 6061h from TPDO1
+        self.pos_mdeg = mv[S_POS:S_POS + 2]
+        self.vel = mv[S_VEL:S_VEL + 2]         # mdeg/s
+        self.age_ms = mv[S_AGE:S_AGE + 2]      # ticks since the last TPDO1
+        self.hb_age = mv[S_HBA:S_HBA + 2]
+        self.leg_flags = mv[S_LF:S_LF + 2]
+        self.lost_tpdo = mv[S_LOST:S_LOST + 2]
+        self.hb_lost_events = mv[S_HBL:S_HBL + 2]
+        self._got = mv[S_GOT:S_GOT + 2]        # bit 0 TPDO1, bit 1 TPDO2 since the last SYNC
+        self._fr = mv[S_FR:S_FR + 2]           # fault-reset sequencer step per drive
+        self.cw = mv[S_CW:S_CW + 2]            # controlword sent last
+        self.pstate[0] = PS_UNKNOWN
+        self.pstate[1] = PS_UNKNOWN
         self.nmt = array("i", [HB_UNKNOWN, HB_UNKNOWN])
-        self.age_ms = array("i", [0, 0])       # ticks since the last TPDO1
-        self.hb_age = array("i", [0, 0])
-        self.cw = array("i", [0, 0])           # controlword sent last
-        self.leg_flags = array("i", [0, 0])
-        self.lost_tpdo = array("i", [0, 0])
-        self.hb_lost_events = array("i", [0, 0])
         self.emcy_code = array("i", [0, 0])
         self.emcy_reg = array("i", [0, 0])
         self.emcy_count = array("i", [0, 0])
         self.fault_resets = array("i", [0, 0])
-        self._got = bytearray(2)               # bit 0 TPDO1, bit 1 TPDO2 since the last SYNC
-        self._fr = bytearray(2)                # fault-reset sequencer step per drive
         self._boot = bytearray(2)
         self.enable_req = 0
         self.enabled = False
@@ -312,7 +487,26 @@ class CanMaster:
         g = _gcd(n, d)
         self._p_num, self._p_den = n // g, d // g
         self._p_lim = _LIM30 // self._p_num
-        self._p_k = array("i", [self._p_num, self._p_den, self._p_lim, 0])   # tpdo2_mdeg's k
+        st = self._st                  # the kernels' copy
+        st[S_FB_NUM] = self._fb_num
+        st[S_FB_DEN] = self._fb_den
+        st[S_FB_LIM] = self._fb_lim
+        st[S_P_NUM] = self._p_num
+        st[S_P_DEN] = self._p_den
+        st[S_P_LIM] = self._p_lim
+        st[S_TQ_NUM] = self._tq_num
+        st[S_TQ_DEN] = self._tq_den
+        st[S_CMD_LIM] = self._cmd_lim
+        st[S_MAXP] = self._max_permille
+
+    # enable_req lives in the state words (rpdo_pack and can_post read it); not on the tick path
+    @property
+    def enable_req(self):
+        return self._st[S_ENREQ]
+
+    @enable_req.setter
+    def enable_req(self, v):
+        self._st[S_ENREQ] = v
 
     # ------------------------------------------------------------------ tick
     def tick(self, torque_l_mNm, torque_r_mNm):
@@ -327,110 +521,29 @@ class CanMaster:
         anyf = self._any
         recv = self._recv
         d = self._rxbuf
-        ids = self.node_ids
-        id0 = ids[0]
-        id1 = ids[1]
-        # the per-drive arrays in locals: one attribute lookup each per tick, not per use
-        leg_flags = self.leg_flags
-        got_a = self._got
-        age = self.age_ms
+        st = self._st
         n = 0
         while n < _MAX_RX and anyf(0):
             rx[3] = mv                # full-length view again (the adapter may shorten it)
             recv(0, rx)
             n += 1
-            cob = rx[0]
-            dlc = len(rx[3])
-            node = cob & 0x7F
-            fn = cob & 0x780
-            if node == id0:
-                leg = 0
-            elif node == id1:
-                leg = 1
-            else:
-                continue
-            # the two TPDOs of every SYNC written out here (4 frames a tick); the rest below
-            if fn == COB_TPDO1 and dlc >= 4:
-                sw = d[0] | (d[1] << 8)
-                self.statusword[leg] = sw
-                self.pstate[leg] = _PS_OF_LOW7[sw & 0x7F]
-                p = d[2] | (d[3] << 8)
-                if p & 0x8000:
-                    p -= 0x10000
-                lim = self._fb_lim
-                if -lim < p < lim:
-                    # _div_round(p * num, den) written out
-                    p *= self._fb_num
-                    den = self._fb_den
-                    p = (p + (den >> 1)) // den if p >= 0 else -((-p + (den >> 1)) // den)
-                else:
-                    p = 0
-                self.torque[leg] = p
-                if dlc >= 5:
-                    m = d[4]
-                    self.mode[leg] = m - 256 if m & 0x80 else m
-                got_a[leg] |= 1
-                age[leg] = 0
-            elif fn == COB_TPDO2 and dlc >= 8:
-                # position and velocity -> mdeg, mdeg/s: one kernel call (tpdo2_mdeg_plain)
-                pk = self._p_k
-                pk[3] = leg
-                if tpdo2_mdeg(d, pk, self.pos_mdeg, self.vel):
-                    leg_flags[leg] |= F_RANGE      # the value out of range keeps its last value
-                got_a[leg] |= 2
-            else:
-                self._dispatch(leg, fn, dlc)
+            # the TPDOs (4 frames a tick) in one kernel call; EMCY / heartbeat / SDO in Python
+            leg = can_rx(st, d, rx[0], len(rx[3]))
+            if leg:
+                self._dispatch(leg - 1, rx[0] & 0x780, len(rx[3]))
         self.rx_frames = (self.rx_frames + n) & _LIM30
         if n == _MAX_RX and anyf(0):
             self.rx_backlog = (self.rx_backlog + 1) & _LIM30
             self._mflags |= F_RX_BACKLOG
         else:
             self._mflags &= ~F_RX_BACKLOG
-        running = self.phase >= PH_ENABLE and self.phase != PH_FAILED
-        en = True
-        lost = self.lost_tpdo
-        hb_age = self.hb_age
-        pstate = self.pstate
-        sync_running = self._sync_out and running
-        hb_timeout = self.hb_timeout_ms if running else 0
-        for leg in range(2):
-            lf = leg_flags[leg]
-            if sync_running:
-                got = got_a[leg]
-                if got != 3:
-                    if lost[leg] < _LIM30 - 2:   # counters stay small ints
-                        if not got & 1:
-                            lost[leg] += 1
-                        if not got & 2:
-                            lost[leg] += 1
-                    lf |= F_TPDO_MISSING
-                else:
-                    lf &= ~F_TPDO_MISSING
-            got_a[leg] = 0
-            a = age[leg]
-            if a < _LIM30:
-                a += 1
-                age[leg] = a
-            # heartbeat consumer: from NMT start on (the producer 1017h is configured by then)
-            if hb_timeout > 0:
-                h = hb_age[leg]
-                if h < _LIM30:
-                    h += 1
-                    hb_age[leg] = h
-                if h > hb_timeout and not lf & F_HEARTBEAT_LOST:
-                    lf |= F_HEARTBEAT_LOST
-                    self.hb_lost_events[leg] += 1
-            ps = pstate[leg]
-            if ps == PS_FAULT or ps == PS_FAULT_REACTION_ACTIVE:
-                lf |= F_DRIVE_FAULT
-            else:
-                lf &= ~F_DRIVE_FAULT
-            leg_flags[leg] = lf
-            if (ps != PS_OPERATION_ENABLED or lf & (F_HEARTBEAT_LOST | F_DRIVE_FAULT | F_DRIVE_RESET)
-                    or a > STALE_MS):
-                en = False
-        self.enabled = en and self.enable_req == 1
-        f = self._mflags | leg_flags[0] | leg_flags[1]
+        ph = self.phase
+        if ph >= PH_ENABLE and ph != PH_FAILED:
+            f = can_post(st, self._sync_out, self.hb_timeout_ms)
+        else:
+            f = can_post(st, 0, 0)
+        self.enabled = f >= EN_BIT
+        f = self._mflags | (f & (EN_BIT - 1))
         self.flags = f
         self.flags_seen |= f
 
@@ -525,44 +638,30 @@ class CanMaster:
             self.pstate[1] = PS_UNKNOWN
             return
         ok = True
-        pstate = self.pstate
-        fr = self._fr
+        st = self._st
+        buf = self._rpdo_buf
+        # both RPDO1 payloads in one kernel call; a drive off the steady state goes through
+        # the CiA 402 sequencer first (rare: bring-up, faults, disable)
+        rest = rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
+        if rest:
+            if rest & 1:
+                st[S_CWX] = self._controlword(0)
+            if rest & 2:
+                st[S_CWX + 1] = self._controlword(1)
+            rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
         send = self._send
+        rpdo = self._rpdo
         rpdo_id = self._rpdo_id
-        steady = self.enable_req
-        for leg in range(2):
-            ps = pstate[leg]
-            if steady and ps == PS_OPERATION_ENABLED and not fr[leg]:
-                cw = CW_ENABLE_OPERATION   # the steady state: what _controlword() answers here
-            else:
-                cw = self._controlword(leg)
-            self.cw[leg] = cw
-            t = torque_l_mNm if leg == 0 else torque_r_mNm
-            p = 0
-            if cw == CW_ENABLE_OPERATION and ps == PS_OPERATION_ENABLED:
-                lim = self._cmd_lim
-                if t > lim:
-                    t = lim
-                elif t < -lim:
-                    t = -lim
-                p = t * self._tq_num       # _div_round(p, den) written out
-                den = self._tq_den
-                p = (p + (den >> 1)) // den if p >= 0 else -((-p + (den >> 1)) // den)
-                mp = self._max_permille
-                if p > mp:
-                    p = mp
-                elif p < -mp:
-                    p = -mp
-            b = self._rpdo[leg]
-            b[0] = cw & 0xFF
-            b[1] = (cw >> 8) & 0xFF
-            b[2] = p & 0xFF
-            b[3] = (p >> 8) & 0xFF
-            try:                       # _tx() written out (3 frames a tick)
-                send(b, rpdo_id[leg])
-            except OSError:
-                self._send_failed()
-                ok = False
+        try:                           # _tx() written out (3 frames a tick)
+            send(rpdo[0], rpdo_id[0])
+        except OSError:
+            self._send_failed()
+            ok = False
+        try:
+            send(rpdo[1], rpdo_id[1])
+        except OSError:
+            self._send_failed()
+            ok = False
         try:
             send(self._sync, COB_SYNC)
             self._sync_out = 1

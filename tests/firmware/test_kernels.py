@@ -274,40 +274,245 @@ def _round_half_away(n, d):
     return q if n >= 0 else -q
 
 
-def test_tpdo2_plain_against_struct_and_viper_equals_plain():
+# ---------------------------------------------------------------- CAN master (can_drive.py)
+def _can_state(rated, rng):
+    # a master's state words (CanMaster._st) with the scaling of a drive of `rated` mN·m, the
+    # per-drive words random but in the ranges the tick keeps them in
     from firmware.drivers import can_drive as CAN
 
-    num, den = 360000, CAN.POS_PER_OUTPUT_REV       # reduced by the gcd like _set_scaling does
-    g = num
-    b_ = den
-    while b_:
-        g, b_ = b_, g % b_
-    num //= g
-    den //= g
-    lim = 0x3FFFFFFF // num
-    rng = _Lcg(11)
-    d = bytearray(8)
-    edges = (0, 1, -1, lim, -lim, lim + 1, -lim - 1, 0x3FFFFFFF, -0x40000000, 12345678, -7654321)
-    for i in range(3000):
-        for j in range(2):
-            if i < len(edges) * len(edges):
-                v = edges[(i // len(edges)) if j == 0 else (i % len(edges))]
+    m = CAN.CanMaster(_NoBus(), (5, 6))
+    m._set_scaling(rated)
+    st = m._st
+    for leg in (0, 1):
+        st[CAN.S_SW + leg] = rng.u16()
+        st[CAN.S_PS + leg] = rng.u16() % 9
+        st[CAN.S_LF + leg] = rng.u16() & 0x3FFFF
+        st[CAN.S_GOT + leg] = rng.u16() & 3
+        st[CAN.S_AGE + leg] = rng.u16() % 8
+        st[CAN.S_HBA + leg] = rng.u16() % 200
+        st[CAN.S_LOST + leg] = rng.u16()
+        st[CAN.S_HBL + leg] = rng.u16() % 5
+    return st
+
+
+class _NoBus:
+    def send(self, data, id):
+        pass
+
+    def recv(self, fifo, lst):
+        return lst
+
+    def any(self, fifo):
+        return 0
+
+
+_RATED = (419, 1, 7, 1000, 32767)
+
+
+def _can_frames(n, seed):
+    # (cob, dlc, data): TPDO1 / TPDO2 / EMCY / heartbeat / SDO / RPDO / SYNC of the two known
+    # nodes and of unknown ones, every dlc, edge bytes (sign bits, the top byte's range limits)
+    rng = _Lcg(seed)
+    fns = (0x180, 0x280, 0x180, 0x280, 0x080, 0x700, 0x580, 0x200, 0x000)
+    nodes = (5, 6, 5, 6, 7, 0, 0x7F)
+    edge = (0x00, 0xFF, 0x80, 0x7F, 0x3F, 0x40, 0xBF, 0xC0, 0x01)
+    for i in range(n):
+        cob = fns[rng.u16() % len(fns)] | nodes[rng.u16() % len(nodes)]
+        dlc = 8 if rng.u16() & 3 else rng.u16() % 9
+        d = bytearray(8)
+        for j in range(8):
+            d[j] = edge[rng.u16() % len(edge)] if rng.u16() & 1 else rng.u16() & 0xFF
+        yield cob, dlc, d
+
+
+def test_can_rx_plain_against_struct():
+    # the decode by the frame layouts of FS §5 (struct), the scaling by an independent rounding
+    from firmware.drivers import can_drive as CAN
+
+    rng = _Lcg(21)
+    for rated in _RATED:
+        st = _can_state(rated, rng)
+        fb_num, fb_den, fb_lim = st[CAN.S_FB_NUM], st[CAN.S_FB_DEN], st[CAN.S_FB_LIM]
+        p_num, p_den, p_lim = st[CAN.S_P_NUM], st[CAN.S_P_DEN], st[CAN.S_P_LIM]
+        for cob, dlc, d in _can_frames(600, rated):
+            before = list(st)
+            r = CAN.can_rx_plain(st, d, cob, dlc)
+            node = cob & 0x7F
+            fn = cob & 0x780
+            if node not in (5, 6):
+                assert r == 0 and list(st) == before
+                continue
+            leg = node - 5
+            want = list(before)
+            if fn == 0x180 and dlc >= 4:
+                assert r == 0
+                sw, tq = struct.unpack_from("<Hh", d, 0)
+                want[CAN.S_SW + leg] = sw
+                want[CAN.S_PS + leg] = CAN.power_state(sw)
+                want[CAN.S_TQ + leg] = _round_half_away(tq * fb_num, fb_den) if -fb_lim < tq < fb_lim else 0
+                if dlc >= 5:
+                    want[CAN.S_MODE + leg] = struct.unpack_from("<b", d, 4)[0]
+                want[CAN.S_GOT + leg] |= 1
+                want[CAN.S_AGE + leg] = 0
+            elif fn == 0x280 and dlc >= 8:
+                assert r == 0
+                for k, raw in enumerate(struct.unpack_from("<ii", d, 0)):
+                    if -p_lim <= raw <= p_lim:
+                        want[(CAN.S_POS, CAN.S_VEL)[k] + leg] = _round_half_away(raw * p_num, p_den)
+                    else:
+                        want[CAN.S_LF + leg] |= CAN.F_RANGE
+                want[CAN.S_GOT + leg] |= 2
             else:
-                v = rng.i32() >> (rng.u16() & 15)
-            struct.pack_into("<i", d, 4 * j, v)
-        for leg in (0, 1):
-            k = array("i", [num, den, lim, leg])
-            pa = array("i", [-5, -5])
-            va = array("i", [-5, -5])
-            bad = CAN.tpdo2_mdeg_plain(d, k, pa, va)
-            p_raw, v_raw = struct.unpack_from("<ii", d, 0)
-            for bit, raw, arr in ((1, p_raw, pa), (2, v_raw, va)):
-                if -lim <= raw <= lim:
-                    assert not bad & bit and arr[leg] == _round_half_away(raw * num, den)
-                else:
-                    assert bad & bit and arr[leg] == -5
-            if K.tpdo2_mdeg is not None:
-                pb = array("i", [-5, -5])
-                vb = array("i", [-5, -5])
-                assert K.tpdo2_mdeg(d, k, pb, vb) == bad
-                assert list(pa) == list(pb) and list(va) == list(vb)
+                assert r == leg + 1
+            assert list(st) == want, (rated, hex(cob), dlc, bytes(d))
+
+
+def test_can_rx_viper_equals_plain():
+    from firmware.drivers import can_drive as CAN
+
+    if K.can_rx is None:
+        return
+    assert CAN.can_rx is K.can_rx
+    for rated in _RATED:
+        a = _can_state(rated, _Lcg(rated))
+        b = _can_state(rated, _Lcg(rated))
+        for cob, dlc, d in _can_frames(1500, rated + 1):
+            ra = CAN.can_rx_plain(a, d, cob, dlc)
+            assert K.can_rx(b, d, cob, dlc) == ra
+            assert list(a) == list(b), (rated, hex(cob), dlc, bytes(d))
+
+
+def _post_cases(st, rng, i):
+    from firmware.drivers import can_drive as CAN
+
+    for leg in (0, 1):
+        st[CAN.S_GOT + leg] = rng.u16() & 3 if rng.u16() & 1 else 3
+        st[CAN.S_PS + leg] = rng.u16() % 9 if rng.u16() & 1 else CAN.PS_OPERATION_ENABLED
+        if rng.u16() & 1:
+            st[CAN.S_LF + leg] = rng.u16() & 0x3FFFF
+        if i % 50 == 0:                                # the counters' saturation
+            st[CAN.S_AGE + leg] = 0x3FFFFFFF - (rng.u16() & 1)
+            st[CAN.S_HBA + leg] = 0x3FFFFFFF - (rng.u16() & 1)
+            st[CAN.S_LOST + leg] = 0x3FFFFFFF - 3 + (rng.u16() & 3)
+        elif rng.u16() & 7 == 0:
+            st[CAN.S_AGE + leg] = rng.u16() % 8
+            st[CAN.S_HBA + leg] = rng.u16() % 200
+    st[CAN.S_ENREQ] = (0, 1, 1, 1, 2)[rng.u16() % 5]
+    return (rng.u16() & 1, (0, 0, 150, 1, rng.u16() % 300)[rng.u16() % 5])
+
+
+def test_can_post_plain_examples():
+    from firmware.drivers import can_drive as CAN
+
+    st = _can_state(419, _Lcg(5))
+    for leg in (0, 1):
+        st[CAN.S_GOT + leg] = 3
+        st[CAN.S_PS + leg] = CAN.PS_OPERATION_ENABLED
+        st[CAN.S_LF + leg] = 0
+        st[CAN.S_AGE + leg] = 0
+        st[CAN.S_HBA + leg] = 0
+        st[CAN.S_LOST + leg] = 0
+        st[CAN.S_HBL + leg] = 0
+    st[CAN.S_ENREQ] = 1
+    assert CAN.can_post_plain(st, 1, 150) == CAN.EN_BIT
+    assert st[CAN.S_GOT] == 0 and st[CAN.S_AGE] == 1 and st[CAN.S_HBA + 1] == 1
+    st[CAN.S_GOT] = 1                                  # TPDO2 of drive 0 missing
+    st[CAN.S_GOT + 1] = 0                              # neither TPDO of drive 1
+    assert CAN.can_post_plain(st, 1, 150) == CAN.F_TPDO_MISSING | CAN.EN_BIT   # not a link loss
+    assert st[CAN.S_LOST] == 1 and st[CAN.S_LOST + 1] == 2
+    st[CAN.S_HBA + 1] = 150
+    st[CAN.S_PS] = CAN.PS_FAULT
+    f = CAN.can_post_plain(st, 0, 150)
+    assert f == CAN.F_TPDO_MISSING | CAN.F_HEARTBEAT_LOST | CAN.F_DRIVE_FAULT
+    assert st[CAN.S_HBL + 1] == 1 and st[CAN.S_LF] == CAN.F_TPDO_MISSING | CAN.F_DRIVE_FAULT
+
+
+def test_can_post_viper_equals_plain():
+    from firmware.drivers import can_drive as CAN
+
+    if K.can_post is None:
+        return
+    assert CAN.can_post is K.can_post
+    a = _can_state(419, _Lcg(9))
+    b = _can_state(419, _Lcg(9))
+    ra = _Lcg(31)
+    rb = _Lcg(31)
+    for i in range(3000):
+        sa = _post_cases(a, ra, i)
+        sb = _post_cases(b, rb, i)
+        assert K.can_post(b, sb[0], sb[1]) == CAN.can_post_plain(a, sa[0], sa[1]), i
+        assert list(a) == list(b), i
+
+
+_CWS = (0x0000, 0x0002, 0x0006, 0x0007, 0x000F, 0x0080)
+
+
+def _pack_cases(st, rng, i):
+    from firmware.drivers import can_drive as CAN
+
+    for leg in (0, 1):
+        st[CAN.S_PS + leg] = rng.u16() % 9 if rng.u16() & 3 == 0 else CAN.PS_OPERATION_ENABLED
+        st[CAN.S_FR + leg] = rng.u16() % 3 if rng.u16() & 7 == 0 else 0
+        st[CAN.S_CWX + leg] = _CWS[rng.u16() % 6] if rng.u16() & 3 == 0 else CAN.CW_NONE
+    st[CAN.S_ENREQ] = (0, 1, 1, 1, 2)[rng.u16() % 5]
+    edges = (0, 1, -1, 41900, -41900, 152000, -152000, 152001, -152001, 0x7FFFFFFF, -0x7FFFFFFF,
+             4190, -4190, 2095, -2095, 209, -210, 50, -50, 99, 100, 150, -150)
+    if i < len(edges) * 2:
+        return edges[i % len(edges)], edges[(i * 7) % len(edges)]
+    return (rng.i32() >> (rng.u16() % 24), rng.i32() >> (rng.u16() % 24))
+
+
+def test_rpdo_pack_plain_against_struct():
+    # RPDO1 by FS §5 (struct "<Hh"): the controlword, the torque only with Enable operation to
+    # an enabled drive, clamped, scaled (independent rounding), clamped to the peak per mille
+    from firmware.drivers import can_drive as CAN
+
+    rng = _Lcg(41)
+    for rated in _RATED:
+        st = _can_state(rated, rng)
+        for i in range(600):
+            t = _pack_cases(st, rng, i)
+            before = list(st)
+            buf = bytearray(b"\xaa" * 8)
+            rest = CAN.rpdo_pack_plain(st, t[0], t[1], buf)
+            for leg in (0, 1):
+                ps = before[CAN.S_PS + leg]
+                cw = before[CAN.S_CWX + leg]
+                if cw == CAN.CW_NONE:
+                    if (before[CAN.S_ENREQ] and ps == CAN.PS_OPERATION_ENABLED
+                            and not before[CAN.S_FR + leg]):
+                        cw = CAN.CW_ENABLE_OPERATION
+                    else:
+                        assert rest & (1 << leg) and buf[4 * leg:4 * leg + 4] == b"\xaa" * 4
+                        assert st[CAN.S_CW + leg] == before[CAN.S_CW + leg]
+                        continue
+                assert not rest & (1 << leg)
+                assert st[CAN.S_CWX + leg] == CAN.CW_NONE and st[CAN.S_CW + leg] == cw
+                p = 0
+                if cw == CAN.CW_ENABLE_OPERATION and ps == CAN.PS_OPERATION_ENABLED:
+                    lim = st[CAN.S_CMD_LIM]
+                    tq = max(-lim, min(lim, t[leg]))
+                    p = _round_half_away(tq * 1000, CAN.GEAR_RATIO * rated)
+                    mp = st[CAN.S_MAXP]
+                    p = max(-mp, min(mp, p))
+                assert struct.unpack_from("<Hh", buf, 4 * leg) == (cw, p), (rated, t, leg)
+
+
+def test_rpdo_pack_viper_equals_plain():
+    from firmware.drivers import can_drive as CAN
+
+    if K.rpdo_pack is None:
+        return
+    assert CAN.rpdo_pack is K.rpdo_pack
+    for rated in _RATED:
+        a = _can_state(rated, _Lcg(rated))
+        b = _can_state(rated, _Lcg(rated))
+        ra = _Lcg(rated + 3)
+        rb = _Lcg(rated + 3)
+        for i in range(1500):
+            ta = _pack_cases(a, ra, i)
+            tb = _pack_cases(b, rb, i)
+            ba = bytearray(b"\xaa" * 8)
+            bb = bytearray(b"\xaa" * 8)
+            assert K.rpdo_pack(b, tb[0], tb[1], bb) == CAN.rpdo_pack_plain(a, ta[0], ta[1], ba)
+            assert ba == bb and list(a) == list(b), (rated, i, ta)
