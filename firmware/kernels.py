@@ -329,11 +329,11 @@ def can_rx(st: ptr32, d: ptr8, cob: int, dlc: int) -> int:
     return leg + 1
 
 @micropython.viper
-def can_post(st: ptr32, sync_running: int, hb_timeout: int) -> int:
+def can_post(st: ptr32, sync_running: int, hb_timeout: int, enable_req: int) -> int:
     # firmware/drivers/can_drive.py can_post_plain step for step (both drives); every word read
     # is >= 0
     en = 0
-    if st[42] == 1:
+    if enable_req == 1:
         en = 1
     acc = 0
     leg = 0

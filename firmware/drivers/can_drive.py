@@ -196,7 +196,7 @@ S_TQ_NUM = const(38)    # command: permille = mN·m * num / den, |mN·m| <= cmd 
 S_TQ_DEN = const(39)
 S_CMD_LIM = const(40)
 S_MAXP = const(41)
-S_ENREQ = const(42)     # enable_req
+S_ENREQ = const(42)     # enable_req, copied in by command() (rpdo_pack reads it)
 S_WORDS = const(43)
 CW_NONE = const(0x10000)   # S_CWX: no sequencer decision, the kernel takes the steady state
 EN_BIT = const(0x1000000)  # can_post's result: all drives enabled (above every flag bit)
@@ -263,13 +263,13 @@ def can_rx_plain(st, d, cob, dlc):
     return leg + 1
 
 
-def can_post_plain(st, sync_running, hb_timeout):
+def can_post_plain(st, sync_running, hb_timeout, enable_req):
     """Per-drive bookkeeping after the receive loop, both drives: TPDO loss (when a SYNC went
     out last tick and the master runs), TPDO1 age, heartbeat age and loss (hb_timeout > 0),
     drive fault.  Returns the ORed leg_flags, plus EN_BIT when both drives are enabled
     (Operation enabled, no link / fault / reset bit, statusword younger than STALE_MS) and
-    enabling is requested.  Plain twin of kernels.can_post."""
-    en = st[S_ENREQ] == 1
+    enable_req is 1.  Plain twin of kernels.can_post."""
+    en = enable_req == 1
     acc = 0
     leg = 0
     while leg < 2:
@@ -499,15 +499,6 @@ class CanMaster:
         st[S_CMD_LIM] = self._cmd_lim
         st[S_MAXP] = self._max_permille
 
-    # enable_req lives in the state words (rpdo_pack and can_post read it); not on the tick path
-    @property
-    def enable_req(self):
-        return self._st[S_ENREQ]
-
-    @enable_req.setter
-    def enable_req(self, v):
-        self._st[S_ENREQ] = v
-
     # ------------------------------------------------------------------ tick
     def tick(self, torque_l_mNm, torque_r_mNm):
         self.receive()
@@ -535,13 +526,13 @@ class CanMaster:
         if n == _MAX_RX and anyf(0):
             self.rx_backlog = (self.rx_backlog + 1) & _LIM30
             self._mflags |= F_RX_BACKLOG
-        else:
+        elif self._mflags & F_RX_BACKLOG:
             self._mflags &= ~F_RX_BACKLOG
         ph = self.phase
         if ph >= PH_ENABLE and ph != PH_FAILED:
-            f = can_post(st, self._sync_out, self.hb_timeout_ms)
+            f = can_post(st, self._sync_out, self.hb_timeout_ms, self.enable_req)
         else:
-            f = can_post(st, 0, 0)
+            f = can_post(st, 0, 0, self.enable_req)
         self.enabled = f >= EN_BIT
         f = self._mflags | (f & (EN_BIT - 1))
         self.flags = f
@@ -640,6 +631,7 @@ class CanMaster:
         ok = True
         st = self._st
         buf = self._rpdo_buf
+        st[S_ENREQ] = self.enable_req  # a plain attribute: a property would make every store dearer
         # both RPDO1 payloads in one kernel call; a drive off the steady state goes through
         # the CiA 402 sequencer first (rare: bring-up, faults, disable)
         rest = rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)

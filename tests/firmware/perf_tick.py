@@ -959,23 +959,58 @@ def kernels_equal():
         if ta != tb or ia[C.IO_FLAGS] != ib[C.IO_FLAGS] or sa[0][i & 1] != sb[0][i & 1]:
             bad += 1
     out["pd_torque"] = [3000, bad]
+    # the CAN master's kernels on random frames / states (tests/firmware/test_kernels.py has
+    # the edge cases): the same state words on both sides, carried along
     from firmware.drivers import can_drive as CAN
-    k = array("i", [9, 10, 0x3FFFFFFF // 9, 0])
+
+    class _Bus:
+        def send(self, data, id):
+            pass
+
+        def recv(self, fifo, lst):
+            return lst
+
+        def any(self, fifo):
+            return 0
+
+    sts = []
+    for i in range(2):
+        m = CAN.CanMaster(_Bus(), (5, 6))
+        m._set_scaling(419)
+        sts.append(m._st)
+    sa, sb = sts
     d = bytearray(8)
-    pa = array("i", [0, 0])
-    va = array("i", [0, 0])
-    pb = array("i", [0, 0])
-    vb = array("i", [0, 0])
-    bad = 0
+    ba = bytearray(8)
+    bb = bytearray(8)
+    cobs = (0x185, 0x186, 0x285, 0x286, 0x185, 0x285, 0x705, 0x086, 0x587, 0x187)
+    bad = [0, 0, 0]
     for i in range(4000):
         for j in range(8):
             seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
             d[j] = (seed >> 11) & 0xFF
-        k[3] = i & 1
-        if (CAN.tpdo2_mdeg_plain(d, k, pa, va) != K.tpdo2_mdeg(d, k, pb, vb) or pa[0] != pb[0]
-                or pa[1] != pb[1] or va[0] != vb[0] or va[1] != vb[1]):
-            bad += 1
-    out["tpdo2_mdeg"] = [4000, bad]
+        cob = cobs[i % len(cobs)]
+        dlc = 8 if i % 7 else (seed >> 5) % 9
+        if CAN.can_rx_plain(sa, d, cob, dlc) != K.can_rx(sb, d, cob, dlc) or list(sa) != list(sb):
+            bad[0] += 1
+        leg = i & 1
+        for st in sts:
+            st[CAN.S_ENREQ] = (seed >> 3) % 3
+            st[CAN.S_FR + leg] = 1 if (seed >> 7) % 9 == 0 else 0
+            st[CAN.S_CWX + leg] = (0, 6, 7, 15, 0x80)[(seed >> 9) % 5] if (seed >> 13) % 4 == 0 else CAN.CW_NONE
+            st[CAN.S_GOT + leg] &= (seed >> 15) & 3
+        sr = (seed >> 17) & 1
+        hbt = (0, 150, 3)[(seed >> 18) % 3]
+        er = (seed >> 20) % 3
+        if CAN.can_post_plain(sa, sr, hbt, er) != K.can_post(sb, sr, hbt, er) or list(sa) != list(sb):
+            bad[1] += 1
+        t0 = (seed >> 2) - 0x8000000
+        t1 = 150000 - (seed >> 11)
+        if (CAN.rpdo_pack_plain(sa, t0, t1, ba) != K.rpdo_pack(sb, t0, t1, bb) or ba != bb
+                or list(sa) != list(sb)):
+            bad[2] += 1
+    out["can_rx"] = [4000, bad[0]]
+    out["can_post"] = [4000, bad[1]]
+    out["rpdo_pack"] = [4000, bad[2]]
     return out
 
 

@@ -397,8 +397,8 @@ def _post_cases(st, rng, i):
         elif rng.u16() & 7 == 0:
             st[CAN.S_AGE + leg] = rng.u16() % 8
             st[CAN.S_HBA + leg] = rng.u16() % 200
-    st[CAN.S_ENREQ] = (0, 1, 1, 1, 2)[rng.u16() % 5]
-    return (rng.u16() & 1, (0, 0, 150, 1, rng.u16() % 300)[rng.u16() % 5])
+    return (rng.u16() & 1, (0, 0, 150, 1, rng.u16() % 300)[rng.u16() % 5],
+            (0, 1, 1, 1, 2, True)[rng.u16() % 6])
 
 
 def test_can_post_plain_examples():
@@ -413,16 +413,16 @@ def test_can_post_plain_examples():
         st[CAN.S_HBA + leg] = 0
         st[CAN.S_LOST + leg] = 0
         st[CAN.S_HBL + leg] = 0
-    st[CAN.S_ENREQ] = 1
-    assert CAN.can_post_plain(st, 1, 150) == CAN.EN_BIT
-    assert st[CAN.S_GOT] == 0 and st[CAN.S_AGE] == 1 and st[CAN.S_HBA + 1] == 1
+    assert CAN.can_post_plain(st, 1, 150, 1) == CAN.EN_BIT
+    assert CAN.can_post_plain(st, 0, 0, 0) == 0                      # enabling not requested
+    assert st[CAN.S_GOT] == 0 and st[CAN.S_AGE] == 2 and st[CAN.S_HBA + 1] == 1
     st[CAN.S_GOT] = 1                                  # TPDO2 of drive 0 missing
     st[CAN.S_GOT + 1] = 0                              # neither TPDO of drive 1
-    assert CAN.can_post_plain(st, 1, 150) == CAN.F_TPDO_MISSING | CAN.EN_BIT   # not a link loss
+    assert CAN.can_post_plain(st, 1, 150, 1) == CAN.F_TPDO_MISSING | CAN.EN_BIT   # not a link loss
     assert st[CAN.S_LOST] == 1 and st[CAN.S_LOST + 1] == 2
     st[CAN.S_HBA + 1] = 150
     st[CAN.S_PS] = CAN.PS_FAULT
-    f = CAN.can_post_plain(st, 0, 150)
+    f = CAN.can_post_plain(st, 0, 150, 1)
     assert f == CAN.F_TPDO_MISSING | CAN.F_HEARTBEAT_LOST | CAN.F_DRIVE_FAULT
     assert st[CAN.S_HBL + 1] == 1 and st[CAN.S_LF] == CAN.F_TPDO_MISSING | CAN.F_DRIVE_FAULT
 
@@ -440,7 +440,7 @@ def test_can_post_viper_equals_plain():
     for i in range(3000):
         sa = _post_cases(a, ra, i)
         sb = _post_cases(b, rb, i)
-        assert K.can_post(b, sb[0], sb[1]) == CAN.can_post_plain(a, sa[0], sa[1]), i
+        assert K.can_post(b, sb[0], sb[1], sb[2]) == CAN.can_post_plain(a, sa[0], sa[1], sa[2]), i
         assert list(a) == list(b), i
 
 
