@@ -235,98 +235,114 @@ def pd_torque(io: ptr32, thermal_e: ptr32, thermal_limit: ptr32, last: ptr32) ->
     return tq
 
 @micropython.viper
-def can_rx(st: ptr32, d: ptr8, cob: int, dlc: int) -> int:
-    # firmware/drivers/can_drive.py can_rx_plain step for step: one received frame; the TPDOs
-    # of a known node decoded into the state words st (offsets S_* there, as literals here),
-    # 0 returned for those and for other nodes' frames, leg + 1 for the drive's other frames.
-    # Every word read here is >= 0: no sign extension needed.
-    node = cob & 0x7F
-    if node == st[30]:
-        leg = 0
-    elif node == st[31]:
-        leg = 1
-    else:
-        return 0
-    fn = cob & 0x780
-    if fn == 0x180 and dlc >= 4:
-        sw = d[0] | (d[1] << 8)
-        st[0 + leg] = sw
-        # power_state(sw), FS §6
-        m = sw & 0x4F
-        if m == 0x00:
-            ps = 0
-        elif m == 0x40:
-            ps = 1
-        elif m == 0x0F:
-            ps = 6
-        elif m == 0x08:
-            ps = 7
+def can_drain(st: ptr32, d: ptr8, rx, io) -> int:
+    # firmware/drivers/can_drive.py can_drain_plain step for step: drain the receive FIFO, io =
+    # (any, recv, full view of d), rx the pyb.CAN-style list; the TPDOs of a known node decoded
+    # into the state words st (offsets S_* there, as literals here: can_rx_plain's decode),
+    # other nodes' frames skipped.  Returns a drive's other frame (EMCY, heartbeat, SDO: left in
+    # d) as (leg + 1) | function code | dlc << 12, or -n (n frames drained this tick, st[43])
+    # when the FIFO is empty or 16 frames are in.  Every state word read is >= 0.
+    anyf = io[0]
+    recv = io[1]
+    mv = io[2]
+    n = st[43]
+    while n < 16:
+        if int(anyf(0)) == 0:
+            break
+        rx[3] = mv
+        recv(0, rx)
+        n += 1
+        cob = int(rx[0])
+        dlc = int(len(rx[3]))
+        node = cob & 0x7F
+        if node == st[30]:
+            leg = 0
+        elif node == st[31]:
+            leg = 1
         else:
-            m = sw & 0x6F
-            if m == 0x21:
-                ps = 2
-            elif m == 0x23:
-                ps = 3
-            elif m == 0x27:
-                ps = 4
-            elif m == 0x07:
-                ps = 5
+            continue
+        fn = cob & 0x780
+        if fn == 0x180 and dlc >= 4:
+            sw = d[0] | (d[1] << 8)
+            st[0 + leg] = sw
+            # power_state(sw), FS §6
+            m = sw & 0x4F
+            if m == 0x00:
+                ps = 0
+            elif m == 0x40:
+                ps = 1
+            elif m == 0x0F:
+                ps = 6
+            elif m == 0x08:
+                ps = 7
             else:
-                ps = 8
-        st[2 + leg] = ps
-        p = d[2] | (d[3] << 8)
-        if p & 0x8000:
-            p -= 0x10000
-        lim = st[34]
-        if p > 0 - lim and p < lim:
-            p *= st[32]
-            den = st[33]
-            if p >= 0:
-                p = (p + (den >> 1)) // den
-            else:
-                p = 0 - ((0 - p + (den >> 1)) // den)
-        else:
-            p = 0
-        st[4 + leg] = p
-        if dlc >= 5:
-            m = d[4]
-            if m & 0x80:
-                m -= 256
-            st[6 + leg] = m
-        st[22 + leg] = st[22 + leg] | 1
-        st[12 + leg] = 0
-        return 0
-    if fn == 0x280 and dlc >= 8:
-        num = st[35]
-        den = st[36]
-        lim = st[37]
-        half = den >> 1
-        o = 0
-        while o < 8:
-            b3 = d[o + 3]
-            if b3 >= 0x40 and b3 < 0xC0:
-                st[16 + leg] = st[16 + leg] | 0x0800          # F_RANGE
-            else:
-                hi = b3
-                if b3 & 0x80:
-                    hi = b3 - 256
-                v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | (hi << 24)
-                if v > lim or v < 0 - lim:
-                    st[16 + leg] = st[16 + leg] | 0x0800
+                m = sw & 0x6F
+                if m == 0x21:
+                    ps = 2
+                elif m == 0x23:
+                    ps = 3
+                elif m == 0x27:
+                    ps = 4
+                elif m == 0x07:
+                    ps = 5
                 else:
-                    v *= num
-                    if v >= 0:
-                        v = (v + half) // den
+                    ps = 8
+            st[2 + leg] = ps
+            p = d[2] | (d[3] << 8)
+            if p & 0x8000:
+                p -= 0x10000
+            lim = st[34]
+            if p > 0 - lim and p < lim:
+                p *= st[32]
+                den = st[33]
+                if p >= 0:
+                    p = (p + (den >> 1)) // den
+                else:
+                    p = 0 - ((0 - p + (den >> 1)) // den)
+            else:
+                p = 0
+            st[4 + leg] = p
+            if dlc >= 5:
+                m = d[4]
+                if m & 0x80:
+                    m -= 256
+                st[6 + leg] = m
+            st[22 + leg] = st[22 + leg] | 1
+            st[12 + leg] = 0
+        elif fn == 0x280 and dlc >= 8:
+            num = st[35]
+            den = st[36]
+            lim = st[37]
+            half = den >> 1
+            o = 0
+            while o < 8:
+                b3 = d[o + 3]
+                if b3 >= 0x40 and b3 < 0xC0:
+                    st[16 + leg] = st[16 + leg] | 0x0800          # F_RANGE
+                else:
+                    hi = b3
+                    if b3 & 0x80:
+                        hi = b3 - 256
+                    v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | (hi << 24)
+                    if v > lim or v < 0 - lim:
+                        st[16 + leg] = st[16 + leg] | 0x0800
                     else:
-                        v = 0 - ((half - v) // den)
-                    if o == 0:
-                        st[8 + leg] = v
-                    else:
-                        st[10 + leg] = v
-            o += 4
-        st[22 + leg] = st[22 + leg] | 2
-        return 0
-    return leg + 1
+                        v *= num
+                        if v >= 0:
+                            v = (v + half) // den
+                        else:
+                            v = 0 - ((half - v) // den)
+                        if o == 0:
+                            st[8 + leg] = v
+                        else:
+                            st[10 + leg] = v
+                o += 4
+            st[22 + leg] = st[22 + leg] | 2
+        else:
+            st[43] = n
+            return (leg + 1) | fn | (dlc << 12)
+    st[43] = n
+    return 0 - n
 
 @micropython.viper
 def can_post(st: ptr32, sync_running: int, hb_timeout: int, enable_req: int) -> int:
@@ -548,7 +564,7 @@ counts_mdeg = None
 spline_sample = None
 pd_torque = None
 gather = None
-can_rx = None
+can_drain = None
 can_post = None
 rpdo_pack = None
 pack_record = None
@@ -567,7 +583,7 @@ if HAVE_VIPER:
     spline_sample = _ns["spline_sample"]
     pd_torque = _ns["pd_torque"]
     gather = _ns["gather"]
-    can_rx = _ns["can_rx"]
+    can_drain = _ns["can_drain"]
     can_post = _ns["can_post"]
     rpdo_pack = _ns["rpdo_pack"]
     pack_record = _ns["pack_record"]

@@ -197,7 +197,8 @@ S_TQ_DEN = const(39)
 S_CMD_LIM = const(40)
 S_MAXP = const(41)
 S_ENREQ = const(42)     # enable_req, copied in by command() (rpdo_pack reads it)
-S_WORDS = const(43)
+S_NRX = const(43)       # frames drained in this receive()
+S_WORDS = const(44)
 CW_NONE = const(0x10000)   # S_CWX: no sequencer decision, the kernel takes the steady state
 EN_BIT = const(0x1000000)  # can_post's result: all drives enabled (above every flag bit)
 
@@ -261,6 +262,31 @@ def can_rx_plain(st, d, cob, dlc):
         st[S_GOT + leg] |= 2
         return 0
     return leg + 1
+
+
+def can_drain_plain(st, d, rx, io):
+    """Drain the receive FIFO: io = (any, recv, the full-length view of d), rx the pyb.CAN-style
+    list recv fills.  Up to _MAX_RX frames a tick (st[S_NRX] counts them); the TPDOs decoded
+    into st (can_rx_plain), other nodes' frames skipped.  Returns at a drive's other frame
+    (EMCY, heartbeat, SDO; its bytes stay in d) with (leg + 1) | function code | dlc << 12, for
+    CanMaster._dispatch, and is then called again; returns -n when the FIFO is empty or
+    _MAX_RX frames are in.  Plain twin of kernels.can_drain."""
+    anyf = io[0]
+    recv = io[1]
+    mv = io[2]
+    n = st[S_NRX]
+    while n < _MAX_RX and anyf(0):
+        rx[3] = mv                # full-length view again (the adapter may shorten it)
+        recv(0, rx)
+        n += 1
+        cob = rx[0]
+        dlc = len(rx[3])
+        leg = can_rx_plain(st, d, cob, dlc)
+        if leg:
+            st[S_NRX] = n
+            return leg | (cob & 0x780) | (dlc << 12)
+    st[S_NRX] = n
+    return -n
 
 
 def can_post_plain(st, sync_running, hb_timeout, enable_req):
@@ -366,7 +392,7 @@ def rpdo_pack_plain(st, t0, t1, buf):
     return rest
 
 
-can_rx = _K.can_rx or can_rx_plain
+can_drain = _K.can_drain or can_drain_plain
 can_post = _K.can_post or can_post_plain
 rpdo_pack = _K.rpdo_pack or rpdo_pack_plain
 
@@ -394,6 +420,7 @@ class CanMaster:
         self._rxbuf = bytearray(8)
         self._rxmv = memoryview(self._rxbuf)
         self._rx = [0, False, 0, self._rxmv]
+        self._rxio = (can.any, can.recv, self._rxmv)   # can_drain's callables and view
         # transmit buffers: both RPDO1 payloads in one buffer (one rpdo_pack call), sent as views
         self._rpdo_buf = bytearray(8)
         mv = memoryview(self._rpdo_buf)
@@ -507,23 +534,20 @@ class CanMaster:
     def receive(self):
         """Drain up to _MAX_RX frames, then per-drive bookkeeping (loss, heartbeat, age)."""
         self._ms = (self._ms + 1) & _LIM30   # wraps after 12 days; differences are masked
-        rx = self._rx
-        mv = self._rxmv
-        anyf = self._any
-        recv = self._recv
-        d = self._rxbuf
         st = self._st
-        n = 0
-        while n < _MAX_RX and anyf(0):
-            rx[3] = mv                # full-length view again (the adapter may shorten it)
-            recv(0, rx)
-            n += 1
-            # the TPDOs (4 frames a tick) in one kernel call; EMCY / heartbeat / SDO in Python
-            leg = can_rx(st, d, rx[0], len(rx[3]))
-            if leg:
-                self._dispatch(leg - 1, rx[0] & 0x780, len(rx[3]))
+        rx = self._rx
+        d = self._rxbuf
+        io = self._rxio
+        # the whole drain, TPDO decode included, is one kernel call (4 frames a tick); it comes
+        # back only for a drive's EMCY / heartbeat / SDO frame, which _dispatch handles
+        st[S_NRX] = 0
+        r = can_drain(st, d, rx, io)
+        while r > 0:
+            self._dispatch((r & 3) - 1, r & 0x780, r >> 12)
+            r = can_drain(st, d, rx, io)
+        n = -r
         self.rx_frames = (self.rx_frames + n) & _LIM30
-        if n == _MAX_RX and anyf(0):
+        if n == _MAX_RX and self._any(0):
             self.rx_backlog = (self.rx_backlog + 1) & _LIM30
             self._mflags |= F_RX_BACKLOG
         elif self._mflags & F_RX_BACKLOG:
@@ -613,11 +637,13 @@ class CanMaster:
 
     def command(self, torque_l_mNm, torque_r_mNm):
         """RPDO1 (controlword + target torque) to each drive, then SYNC."""
-        self._sync_out = 0
-        if self.phase < PH_ENABLE or self.phase == PH_FAILED:
+        ph = self.phase
+        if ph < PH_ENABLE or ph == PH_FAILED:
+            self._sync_out = 0
             return
         st = self._state
         if st is not None and st() == 4:         # pyb.CAN.BUS_OFF: do not even try
+            self._sync_out = 0
             if not self._mflags & F_BUS_OFF:
                 self.bus_off_events += 1
             self._mflags |= F_BUS_OFF
@@ -654,11 +680,12 @@ class CanMaster:
         except OSError:
             self._send_failed()
             ok = False
-        try:
+        try:                           # _sync_out: 1 when this tick's SYNC went out
             send(self._sync, COB_SYNC)
             self._sync_out = 1
             self.sync_count = (self.sync_count + 1) & _LIM30
         except OSError:
+            self._sync_out = 0
             self._send_failed()
             ok = False
         # the master's own heartbeat, every hb_period_ms (the drives quick-stop without it)
@@ -670,7 +697,7 @@ class CanMaster:
             else:
                 ok = False
         self._hb_t = h
-        if ok:
+        if ok and self._mflags & (F_BUS_OFF | F_SEND_FAIL):   # (no store on the common path)
             self._mflags &= ~(F_BUS_OFF | F_SEND_FAIL)
         self.flags = self._mflags | self.leg_flags[0] | self.leg_flags[1]
 

@@ -979,6 +979,11 @@ def kernels_equal():
         m._set_scaling(419)
         sts.append(m._st)
     sa, sb = sts
+    from hil_bench.stand_ins.chips.stub_cia402 import FakeCAN
+    cans = [FakeCAN(depth=32), FakeCAN(depth=32)]
+    rxd = [bytearray(8), bytearray(8)]
+    rxl = [[0, False, 0, memoryview(x)] for x in rxd]
+    rxio = [(cans[k].any, cans[k].recv, rxl[k][3]) for k in (0, 1)]
     d = bytearray(8)
     ba = bytearray(8)
     bb = bytearray(8)
@@ -990,8 +995,23 @@ def kernels_equal():
             d[j] = (seed >> 11) & 0xFF
         cob = cobs[i % len(cobs)]
         dlc = 8 if i % 7 else (seed >> 5) % 9
-        if CAN.can_rx_plain(sa, d, cob, dlc) != K.can_rx(sb, d, cob, dlc) or list(sa) != list(sb):
-            bad[0] += 1
+        for c in cans:
+            c.deliver(cob, d, dlc)
+        if i % 5 == 4:                     # 5 frames a round, then both sides drain
+            res = []
+            for k in (0, 1):
+                st = sts[k]
+                c = cans[k]
+                st[CAN.S_NRX] = 0
+                drain = CAN.can_drain_plain if k == 0 else K.can_drain
+                h = 0
+                r = 1
+                while r > 0:
+                    r = drain(st, rxd[k], rxl[k], rxio[k])
+                    h = (h * 31 + r) & 0xFFFFFF
+                res.append(h)
+            if res[0] != res[1] or list(sa) != list(sb):
+                bad[0] += 1
         leg = i & 1
         for st in sts:
             st[CAN.S_ENREQ] = (seed >> 3) % 3
@@ -1008,7 +1028,7 @@ def kernels_equal():
         if (CAN.rpdo_pack_plain(sa, t0, t1, ba) != K.rpdo_pack(sb, t0, t1, bb) or ba != bb
                 or list(sa) != list(sb)):
             bad[2] += 1
-    out["can_rx"] = [4000, bad[0]]
+    out["can_drain"] = [800, bad[0]]
     out["can_post"] = [4000, bad[1]]
     out["rpdo_pack"] = [4000, bad[2]]
     return out

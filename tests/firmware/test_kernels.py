@@ -367,19 +367,84 @@ def test_can_rx_plain_against_struct():
             assert list(st) == want, (rated, hex(cob), dlc, bytes(d))
 
 
-def test_can_rx_viper_equals_plain():
+def _drain_both(a, b, frames):
+    # the same frames into two stub FIFOs, drained by the plain twin (a) and the kernel (b);
+    # every return (the frames handed to _dispatch, with their bytes) must agree
+    from firmware.drivers import can_drive as CAN
+    from hil_bench.stand_ins.chips.stub_cia402 import FakeCAN
+
+    sides = []
+    for st in (a, b):
+        can = FakeCAN(depth=32)
+        d = bytearray(8)
+        mv = memoryview(d)
+        sides.append((st, can, d, [0, False, 0, mv], (can.any, can.recv, mv)))
+    for cob, dlc, data in frames:
+        for side in sides:
+            side[1].deliver(cob, data, dlc)
+    outs = []
+    for k in (0, 1):
+        st, can, d, rx, io = sides[k]
+        drain = CAN.can_drain_plain if k == 0 else K.can_drain
+        out = []
+        while True:
+            st[CAN.S_NRX] = 0
+            while True:
+                r = drain(st, d, rx, io)
+                out.append(r)
+                if r <= 0:
+                    break
+                out.append(bytes(d[:r >> 12]))
+            if not can.count:
+                break
+        outs.append(out)
+    return outs
+
+
+def test_can_drain_plain_runs_the_frames_through_can_rx_plain():
+    from firmware.drivers import can_drive as CAN
+    from hil_bench.stand_ins.chips.stub_cia402 import FakeCAN
+
+    rng = _Lcg(3)
+    a = _can_state(419, rng)
+    b = _can_state(419, _Lcg(3))
+    frames = list(_can_frames(20, 5))
+    can = FakeCAN(depth=32)
+    d = bytearray(8)
+    mv = memoryview(d)
+    rx = [0, False, 0, mv]
+    for cob, dlc, data in frames:
+        can.deliver(cob, data, dlc)
+    a[CAN.S_NRX] = 0
+    seen = 0
+    r = CAN.can_drain_plain(a, d, rx, (can.any, can.recv, mv))
+    while r > 0:
+        r = CAN.can_drain_plain(a, d, rx, (can.any, can.recv, mv))
+    assert r == -16 and can.count == 4                 # at most 16 frames a tick
+    for cob, dlc, data in frames[:16]:
+        leg = CAN.can_rx_plain(b, data, cob, dlc)
+        seen += 1
+    b[CAN.S_NRX] = 16
+    assert list(a) == list(b) and seen == 16
+
+
+def test_can_drain_viper_equals_plain():
     from firmware.drivers import can_drive as CAN
 
-    if K.can_rx is None:
+    if K.can_drain is None:
         return
-    assert CAN.can_rx is K.can_rx
+    assert CAN.can_drain is K.can_drain
     for rated in _RATED:
         a = _can_state(rated, _Lcg(rated))
         b = _can_state(rated, _Lcg(rated))
-        for cob, dlc, d in _can_frames(1500, rated + 1):
-            ra = CAN.can_rx_plain(a, d, cob, dlc)
-            assert K.can_rx(b, d, cob, dlc) == ra
-            assert list(a) == list(b), (rated, hex(cob), dlc, bytes(d))
+        frames = list(_can_frames(1200, rated + 1))
+        i = 0
+        while i < len(frames):
+            k = 1 + (i * 7) % 24                       # 1..24 frames a round: 16 a tick at most
+            oa, ob = _drain_both(a, b, frames[i:i + k])
+            assert oa == ob, (rated, i)
+            assert list(a) == list(b), (rated, i)
+            i += k
 
 
 def _post_cases(st, rng, i):
