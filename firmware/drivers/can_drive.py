@@ -210,7 +210,7 @@ def can_rx_plain(st, d, cob, dlc):
     other nodes, leg + 1 for the other frames of a drive (CanMaster._dispatch).  Scaling rounds
     half away from zero; a torque outside +-lim reads 0, a position / velocity outside +-lim (or
     whose top byte would not fit a 31-bit small int once shifted: checked first) is not written
-    and sets F_RANGE.  Plain twin of kernels.can_rx."""
+    and sets F_RANGE.  The decode of can_drain_plain; kernels.can_drain has it inline."""
     node = cob & 0x7F
     if node == st[S_NODE]:
         leg = 0
