@@ -1,7 +1,7 @@
 """The firmware in a PYBv1.1's heap (issue 13): on the emulated board, frozen as deployed, with
 the SD ring outside the heap as firmware/board.py places it, the stand-ins counted apart
 (PYBV11-FROZEN-SI: the board's heap plus their allowance), the firmware leaves >= 30 % of the
-board's 97 KiB heap free at its high-water, and the boot still succeeds with BALLAST of ballast
+board's 97 KiB heap free at its high-water, and the boot still succeeds with 24 KiB of ballast
 (docs/performance.md §9.2, §10.8).  2000 session ticks (the fast path; `make mcu-bench` runs the whole
 session).  Checked against the heap the guest's own gc reports, not against the firmware."""
 import json
@@ -52,10 +52,12 @@ def test_firmware_leaves_30_percent_of_the_board_heap(heap):
     assert h["firmware_fits_30pct"] is True
 
 
-def test_boot_with_20_kib_of_ballast():
-    # 28 KiB before issue 13's viper kernels (6.7 KB of native code in the heap, +4.5 KB):
-    # 24 KiB fitted, 26 KiB did not (docs/performance.md §10.4); the CAN master's kernels
-    # (+3.3 KB, §10.5): 20 KiB fits, 22 KiB does not
-    h = _run("ballast=20480")
+def test_boot_with_24_kib_of_ballast():
+    # 28 KiB before issue 13's viper kernels; with the kernels compiled into the heap at import
+    # it fell to 16 KiB (the CAN and supervisor kernels, §10.5-10.6).  Frozen as native code
+    # (firmware.kernels_native, §10.8) they are in flash: 28 KiB fits again, 32 KiB does not
+    h = _run("ballast=24576")
     assert h["fits"], h
-    assert h["ballast_bytes"] == 20480
+    assert h["ballast_bytes"] == 24576
+    # the kernels came frozen (native code in flash), not compiled into the heap by exec
+    assert h["firmware_imports_by_module_bytes"]["kernels"] < 2048, h
