@@ -253,9 +253,16 @@ def stub_costs(n=2000):
             lst[3] = mv
             recv(0, lst)
 
+    rpdo_ids = master._rpdo_id
+
     def sync_and_drain_untimed(k):
+        # the SYNC as a tick sends it: after both drives' RPDO1 (sent untimed here), so each
+        # drive stub applies its controlword and torque at the SYNC as it does in the session
+        # (a SYNC alone leaves ~6.5 k per tick of that stub work in the firmware share: 10.5)
         tot = 0
         for _ in range(k):
+            send(rpdo, rpdo_ids[0])
+            send(rpdo, rpdo_ids[1])
             t0 = ticks_us()
             send(sync, 0x080)
             tot += ticks_diff(ticks_us(), t0)
