@@ -363,6 +363,39 @@ def _timed_calls(fn, prep, n):
     return tot
 
 
+def _record(call, rx, spi, n):
+    """n calls of a driver's call() on the stub bus (heap locked), each reply its receive buffer
+    rx held afterwards recorded: (replies, raw us summed, bus transfers)."""
+    reps = [bytearray(len(rx)) for _ in range(n)]
+    t0 = spi.transfers
+    raw = 0
+    for i in range(n):
+        _lock()
+        a = ticks_us()
+        call()
+        raw += ticks_diff(ticks_us(), a)
+        _unlock()
+        reps[i][:] = rx
+    return reps, raw, spi.transfers - t0
+
+
+def _null_replay(dev, wr_attr, call, rx, reps, n):
+    """The same n calls on a null bus: dev's chip select and transfer (attribute wr_attr)
+    swapped for native no-op calls, each recorded reply put back into rx untimed; ns per call."""
+    wr = getattr(dev, wr_attr)
+    cs = dev._cs
+    setattr(dev, wr_attr, {}.get)
+    dev._cs = [].count
+
+    def replay(i):
+        rx[:] = reps[i]
+
+    null = _timed_calls(call, replay, n) * 1000 // n
+    setattr(dev, wr_attr, wr)
+    dev._cs = cs
+    return null
+
+
 def residue(costs, n=400):
     """The cost model's error, per driver call: the firmware share by the model (raw minus
     transfers x the microbenchmarked stub costs) against the same calls on a null bus, where
@@ -427,67 +460,22 @@ def residue(costs, n=400):
 
     # --- resting clutch poll (LOCKED after bring-up): the stub's replies recorded, replayed
     k = hw.knees[0]
-    spi = b.stp_spi
-    reps = [bytearray(5) for _ in range(n)]
-    rr = k._r
-
-    t0 = spi.transfers
-    raw = 0
-    for i in range(n):
-        _lock()
-        a = ticks_us()
-        k.poll()
-        raw += ticks_diff(ticks_us(), a)
-        _unlock()
-        reps[i][:] = rr
-    txn = spi.transfers - t0
+    reps, raw, txn = _record(k.poll, k._r, b.stp_spi, n)
     model = (raw * 1000 - txn * costs["stp_txn"]) // n
     st0 = k.lock_state
     f0 = k.flags
-    wr = k._xfer_spi
-    cs = k._cs
-    k._xfer_spi = c2
-    k._cs = c1
-
-    def replay(i):
-        rr[:] = reps[i]
-
-    null = _timed_calls(k.poll, replay, n) * 1000 // n
-    k._xfer_spi = wr
-    k._cs = cs
+    null = _null_replay(k, "_xfer_spi", k.poll, k._r, reps, n)
     out["clutch_poll_resting"] = {"model_ns": model, "null_ns": null, "residue_ns": model - null,
                                   "same_work": k.lock_state == st0 and k.flags == f0,
                                   "stub_txn_per_call": txn / n, "raw_ns": raw * 1000 // n}
 
     # --- encoder read, common path (no DIAG frame: the interleave pushed out of the test)
     e = hw.enc[2]
-    spi = b.enc_spi
     e._diag_left = 1 << 20
-    ex = e._rx
-    reps = [bytearray(2) for _ in range(n)]
-    t0 = spi.transfers
-    raw = 0
-    for i in range(n):
-        _lock()
-        a = ticks_us()
-        e.read()
-        raw += ticks_diff(ticks_us(), a)
-        _unlock()
-        reps[i][:] = ex
-    txn = spi.transfers - t0
+    reps, raw, txn = _record(e.read, e._rx, b.enc_spi, n)
     model = (raw * 1000 - txn * costs["enc_txn"]) // n
     m0 = e.mdeg
-    wr = e._wr
-    cs = e._cs
-    e._wr = c2
-    e._cs = c1
-
-    def replay_e(i):
-        ex[:] = reps[i]
-
-    null = _timed_calls(e.read, replay_e, n) * 1000 // n
-    e._wr = wr
-    e._cs = cs
+    null = _null_replay(e, "_wr", e.read, e._rx, reps, n)
     out["encoder_read"] = {"model_ns": model, "null_ns": null, "residue_ns": model - null,
                            "same_work": e.mdeg == m0, "stub_txn_per_call": txn / n,
                            "raw_ns": raw * 1000 // n}
