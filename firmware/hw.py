@@ -155,16 +155,8 @@ _SV_SF_LOG = const(0x40000)
 _SV_SF_PILOT = const(0x80000)
 
 
-def gather_plain(dst, src, pairs, n):
-    """dst[pairs[2i]] = src[pairs[2i + 1]] for i < n: the plain twin of kernels.gather."""
-    i = 0
-    while i < n:
-        dst[pairs[2 * i]] = src[pairs[2 * i + 1]]
-        i += 1
-
-
-# The log record's fields copied from meas[] and out[] (record index, source index), as bytes
-# for the gather kernel
+# The log record's fields copied from meas[] and out[] (record index, source index), as bytes;
+# _LOG_MAP below joins them for the gather_log kernel
 _LOG_FROM_MEAS = bytes((
     _SD_I_HIP_L, _L_M_HIP_L, _SD_I_HIP_R, _L_M_HIP_R, _SD_I_KNEE_L, _L_M_KNEE_L,
     _SD_I_KNEE_R, _L_M_KNEE_R, _SD_I_PITCH, _L_M_PITCH,

@@ -444,14 +444,6 @@ def rpdo_pack(st: ptr32, t0: int, t1: int, buf: ptr8) -> int:
     return rest
 
 @micropython.viper
-def gather(dst: ptr32, src: ptr32, pairs: ptr8, n: int):
-    # dst[pairs[2i]] = src[pairs[2i + 1]] for i < n: firmware/hw.py gather_plain
-    i = 0
-    while i < n:
-        dst[pairs[2 * i]] = src[pairs[2 * i + 1]]
-        i += 1
-
-@micropython.viper
 def gather_log(dst: ptr32, meas: ptr32, out: ptr32, pairs: ptr8):
     # firmware/hw.py gather_log_plain: dst[pairs[i]] = meas[pairs[i + 1]], or out[... & 0x7F]
     # where bit 7 is set, for each byte pair up to the 0xFF that ends pairs
@@ -950,7 +942,6 @@ angle_word = None
 counts_mdeg = None
 spline_sample = None
 pd_torque = None
-gather = None
 can_drain = None
 can_post = None
 rpdo_pack = None
@@ -979,7 +970,6 @@ if HAVE_VIPER:
     counts_mdeg = _ns["counts_mdeg"]
     spline_sample = _ns["spline_sample"]
     pd_torque = _ns["pd_torque"]
-    gather = _ns["gather"]
     can_drain = _ns["can_drain"]
     can_post = _ns["can_post"]
     rpdo_pack = _ns["rpdo_pack"]

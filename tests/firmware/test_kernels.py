@@ -252,23 +252,6 @@ def test_pd_torque_viper_equals_plain():
             assert x[0] == y[0] and x[1] == y[1]
 
 
-def test_gather_viper_equals_plain_and_the_log_maps():
-    from firmware import hw as HW
-
-    rng = _Lcg(3)
-    src = array("i", [rng.i32() >> 1 for _ in range(16)])
-    for pairs, n in ((HW._LOG_FROM_MEAS, HW.N_LOG_FROM_MEAS), (HW._LOG_FROM_OUT, HW.N_LOG_FROM_OUT)):
-        assert len(pairs) == 2 * n
-        a = array("i", [-1] * SD.N_FIELDS)
-        HW.gather_plain(a, src, pairs, n)
-        for i in range(n):                       # the map itself, read independently
-            assert a[pairs[2 * i]] == src[pairs[2 * i + 1]]
-        if K.gather is not None:
-            b = array("i", [-1] * SD.N_FIELDS)
-            K.gather(b, src, pairs, n)
-            assert list(a) == list(b)
-
-
 def _round_half_away(n, d):
     q = (abs(n) * 2 + d) // (2 * d)
     return q if n >= 0 else -q
@@ -641,8 +624,11 @@ def test_gather_log_viper_equals_plain_and_the_two_maps():
         meas = array("i", [rng.i32() >> (trial & 7) for _ in range(L.N_MEAS)])
         out = array("i", [rng.i32() >> (trial & 7) for _ in range(L.N_OUT)])
         ref = array("i", [trial] * SD.N_FIELDS)
-        HW.gather_plain(ref, meas, HW._LOG_FROM_MEAS, HW.N_LOG_FROM_MEAS)
-        HW.gather_plain(ref, out, HW._LOG_FROM_OUT, HW.N_LOG_FROM_OUT)
+        for src, pairs, n in ((meas, HW._LOG_FROM_MEAS, HW.N_LOG_FROM_MEAS),
+                              (out, HW._LOG_FROM_OUT, HW.N_LOG_FROM_OUT)):
+            assert len(pairs) == 2 * n
+            for i in range(n):                   # each map read on its own
+                ref[pairs[2 * i]] = src[pairs[2 * i + 1]]
         a = array("i", [trial] * SD.N_FIELDS)
         HW.gather_log_plain(a, meas, out, HW._LOG_MAP)
         assert list(a) == list(ref)
@@ -650,6 +636,8 @@ def test_gather_log_viper_equals_plain_and_the_two_maps():
             b = array("i", [trial] * SD.N_FIELDS)
             K.gather_log(b, meas, out, HW._LOG_MAP)
             assert list(b) == list(ref)
+
+
 def test_supervisor_check_tables():
     # the kernels' constant table and the per-state bits against the named thresholds / tables
     # (MicroPython drops underscore consts from a module: those are checked where they exist)
