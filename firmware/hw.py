@@ -77,6 +77,8 @@ _BAT_F_LINK_BAD = const(9)
 _CAN_F_BUS_OFF = const(1)
 _CAN_PS_OPERATION_ENABLED = const(4)
 _CAN_STALE_MS = const(5)
+_ENC_S_FLAGS = const(0)
+_ENC_S_MDEG = const(2)
 _FB_CUE_FAULT = const(8)
 _FB_CUE_STATE_ACTIVE = const(3)
 _FB_CUE_STATE_STATIC = const(4)
@@ -198,6 +200,8 @@ def _check_copies():
         (_CAN_F_BUS_OFF, CAN.F_BUS_OFF),
         (_CAN_PS_OPERATION_ENABLED, CAN.PS_OPERATION_ENABLED),
         (_CAN_STALE_MS, CAN.STALE_MS),
+        (_ENC_S_FLAGS, ENC.S_FLAGS),
+        (_ENC_S_MDEG, ENC.S_MDEG),
         (_FB_CUE_FAULT, FB.CUE_FAULT),
         (_FB_CUE_STATE_ACTIVE, FB.CUE_STATE_ACTIVE),
         (_FB_CUE_STATE_STATIC, FB.CUE_STATE_STATIC),
@@ -362,17 +366,20 @@ class DriverHw:
         self._bg_flags = 0
         enc = self.enc
         # --- every tick: the hip loop's inputs --------------------------------------------
+        # (each encoder's angle and flags are words of its state array, as5048a.S_*)
         e = enc[HIP_L]
         e.read()
-        meas[_L_M_HIP_L] = e.mdeg
-        ef = e.flags
+        s = e._s
+        meas[_L_M_HIP_L] = s[_ENC_S_MDEG]
+        ef = s[_ENC_S_FLAGS]
         if ef & _ENC_BAD:
             flags |= _SV_SF_HIP_ENC_L
         ev = ef & _ENC_EVENT
         e = enc[HIP_R]
         e.read()
-        meas[_L_M_HIP_R] = e.mdeg
-        ef = e.flags
+        s = e._s
+        meas[_L_M_HIP_R] = s[_ENC_S_MDEG]
+        ef = s[_ENC_S_FLAGS]
         if ef & _ENC_BAD:
             flags |= _SV_SF_HIP_ENC_L << 1
         ev |= ef & _ENC_EVENT
@@ -392,8 +399,9 @@ class DriverHw:
             leg = half - SLOT_KNEE_ENC_L
             e = enc[KNEE_L + leg]
             e.read()
-            meas[_L_M_KNEE_L + leg] = e.mdeg
-            ef = e.flags
+            s = e._s
+            meas[_L_M_KNEE_L + leg] = s[_ENC_S_MDEG]
+            ef = s[_ENC_S_FLAGS]
             bit = _SV_SF_HIP_ENC_L << (KNEE_L + leg)
             f = self._kenc_sf & ~bit
             if ef & _ENC_BAD:

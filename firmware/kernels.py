@@ -30,20 +30,6 @@ def parity_even(w: int) -> bool:
     return (w & 1) == 0
 
 @micropython.viper
-def angle_word(rx: ptr8) -> int:
-    # firmware/drivers/as5048a.py angle_word_plain: count, -1 parity error, -2 EF
-    w = (rx[0] << 8) | rx[1]
-    p = w ^ (w >> 8)
-    p ^= p >> 4
-    p ^= p >> 2
-    p ^= p >> 1
-    if p & 1:
-        return -1
-    if w & 0x4000:
-        return -2
-    return w & 0x3FFF
-
-@micropython.viper
 def counts_mdeg(c: int, zero: int, sign: int) -> int:
     # firmware/drivers/as5048a.py counts_mdeg_plain step for step
     d = c - zero
@@ -935,10 +921,77 @@ def sup_post(out: ptr32, s: ptr32, k: ptr32, ctl: int) -> int:
         live |= 0x0100                              # T_KNEE_GUARD
     s[16] = live
     return live
+
+# ---- AS5048A encoder common path (issue 13, docs/performance.md 10.9) ----------------------
+@micropython.viper
+def enc_read(s: ptr32, rx: ptr8, bus) -> int:
+    # firmware/drivers/as5048a.py enc_read_plain step for step, over the state words s (S_*
+    # there, as literals here), bus = (cs.value, spi.write_readinto, READ_ANGLE frame, rx).
+    # Returns the count 1..16383, -1 (R_FAILED), -2 (R_FULL: no frame sent), -3 (R_BAD_WORD).
+    # Every word read is >= 0 except S_COUNT (-1 before the first count: compared with a count
+    # >= 1 only, so the load's sign extension does not matter) and S_SIGN (+-1: its bit 31 is
+    # tested, which is the sign on 32-bit and on 64-bit machine words alike).
+    f = s[0] & ~0x27                      # ~_PER_CALL
+    s[0] = f
+    left = s[4] - 1
+    if s[6] != 0 or s[5] == 0 or left < 0:
+        return -2
+    s[4] = left
+    cs = bus[0]
+    cs(0)
+    bus[1](bus[2], bus[3])
+    cs(1)
+    w = (rx[0] << 8) | rx[1]
+    p = w ^ (w >> 8)
+    p ^= p >> 4
+    p ^= p >> 2
+    p ^= p >> 1
+    c = w & 0x3FFF
+    if (p & 1) != 0 or (w & 0x4000) != 0 or c == 0:
+        return -3
+    if f & 0x1300:                        # _DIAG_INVALID: AS5048A._fail written out
+        a = s[3]
+        if a < 0x3FFFFFF:
+            a += 1
+            s[3] = a
+        if a > 5:                         # STALE_AFTER
+            f |= 0x0008                   # F_STALE
+        s[0] = f
+        return -1
+    if c == s[1]:
+        n = s[7]
+        if n < 500:                       # FROZEN_AFTER
+            n += 1
+            s[7] = n
+            if n == 500:
+                s[10] = s[10] + 1
+                f |= 0x0010               # F_FROZEN
+    else:
+        s[7] = 0
+        f &= ~0x0010
+        s[1] = c
+        # counts_mdeg(c, s[8], s[9]) step for step
+        d = c - s[8]
+        if d >= 8192:
+            d -= 16384
+        elif d < -8192:
+            d += 16384
+        p = d * 5625
+        if p >= 0:
+            a = (p >> 8) + ((p >> 7) & 1)
+        else:
+            p = 0 - p
+            a = 0 - ((p >> 8) + ((p >> 7) & 1))
+        if ((s[9] >> 31) & 1) != 0 and a != -180000:
+            a = 0 - a
+        s[2] = a
+    s[3] = 0
+    s[0] = f & ~0x0008
+    return c
+# ---- end of the AS5048A block ---------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
-angle_word = None
 counts_mdeg = None
 spline_sample = None
 pd_torque = None
@@ -951,6 +1004,7 @@ pack_record = None
 atan2_mdeg = None
 sup_pre = None
 sup_post = None
+enc_read = None
 
 if HAVE_VIPER:
     try:
@@ -966,7 +1020,6 @@ if HAVE_VIPER:
         _ns = {"_ATAN_TAB": array("i", ATAN_TAB)}   # the one CORDIC table, as a buffer for ptr32
         exec(_VIPER_SOURCE, _ns)
     parity_even = _ns["parity_even"]
-    angle_word = _ns["angle_word"]
     counts_mdeg = _ns["counts_mdeg"]
     spline_sample = _ns["spline_sample"]
     pd_torque = _ns["pd_torque"]
@@ -979,4 +1032,5 @@ if HAVE_VIPER:
     atan2_mdeg = _ns["atan2_mdeg"]
     sup_pre = _ns["sup_pre"]
     sup_post = _ns["sup_post"]
+    enc_read = _ns["enc_read"]
     _ns = None

@@ -9,6 +9,8 @@
 # call's frame (FS §4 pipelining), so the value is one tick old.  Extra frames are spent only when
 # the pipeline is not primed, on an interleaved diagnostics read, on a parity retry and on
 # error-flag recovery (at most 7 frames in the worst case).
+from array import array
+
 from firmware.compat import const
 from firmware import kernels as _K
 from firmware.fixed import counts_to_mdeg
@@ -85,21 +87,6 @@ if _K.parity_even is not None:
     parity_ok = _K.parity_even
 
 
-def angle_word_plain(rx):
-    """The answer in rx[0..1] to a READ_ANGLE frame: the 14-bit count, -1 if the word fails
-    even parity (FS §2), -2 if it carries EF = 1 (FS §3).  Plain twin of kernels.angle_word."""
-    w = (rx[0] << 8) | rx[1]
-    p = w ^ (w >> 8)
-    p ^= p >> 4
-    p ^= p >> 2
-    p ^= p >> 1
-    if p & 1:
-        return -1
-    if w & _EF:
-        return -2
-    return w & _DATA
-
-
 def counts_mdeg_plain(c, zero, sign):
     """angle_mdeg() of count c >= 0: fixed.counts_to_mdeg(c, zero) written out, negated for
     sign < 0 (except -180000, which has no positive twin in [-180000, 180000)).  Plain twin of
@@ -120,8 +107,89 @@ def counts_mdeg_plain(c, zero, sign):
     return a
 
 
-angle_word = _K.angle_word or angle_word_plain
 counts_mdeg = _K.counts_mdeg or counts_mdeg_plain
+
+# The driver's state in one array("i") (AS5048A._s), so that the tick's common path is one
+# kernel call over it (enc_read) instead of a dozen attribute loads and stores.  The public names
+# (.flags, .count, .mdeg, .age, .zero, .sign, .frozen_events) read these words through
+# __getattr__; they are read-only (write the word, or use set_zero()).  The tick side reads the
+# words directly (firmware/hw.py: e._s[S_MDEG], e._s[S_FLAGS]).
+S_FLAGS = const(0)      # .flags (F_* bits)
+S_COUNT = const(1)      # .count: last good 14-bit count, -1 = none yet
+S_MDEG = const(2)       # .mdeg: angle_mdeg() of the last good count, kept by read()/set_zero()
+S_AGE = const(3)        # .age: calls since the last good count (capped at _AGE_CAP)
+S_LEFT = const(4)       # calls left before the next interleaved DIAG read (0: this one)
+S_PRIMED = const(5)     # 1 when the last frame sent was CMD_READ_ANGLE
+S_BUSY = const(6)       # set by diagnose() while it owns the bus
+S_SAME = const(7)       # identical counts in a row (up to FROZEN_AFTER)
+S_ZERO = const(8)       # .zero: software zero count
+S_SIGN = const(9)       # .sign: +1 or -1
+S_FROZEN = const(10)    # .frozen_events: transitions into F_FROZEN
+S_WORDS = const(11)
+_NO_DIAG_LEFT = const(0x3FFFFFFF)   # S_LEFT with diag_period 0: no DIAG read due
+_STATE_NAMES = {"flags": S_FLAGS, "count": S_COUNT, "mdeg": S_MDEG, "age": S_AGE,
+                "zero": S_ZERO, "sign": S_SIGN, "frozen_events": S_FROZEN}
+
+# enc_read() results besides a count 1..16383
+R_FAILED = const(-1)    # no valid angle this call (a diag bit says the angle is invalid)
+R_FULL = const(-2)      # busy, not primed or a DIAG read due: read() takes its full path
+R_BAD_WORD = const(-3)  # the answer in rx failed parity, carries EF or is count 0: recovery
+
+
+def enc_read_plain(s, rx, bus):
+    """The common path of AS5048A.read() over its state words s (S_*): one READ_ANGLE frame
+    on bus = (cs.value, spi.write_readinto, READ_ANGLE frame bytes, rx), the answer's parity,
+    EF and data bits, the FS §7 validity rule, the frozen check, count -> mdeg, age and the
+    stale bit.  Returns the count 1..16383, or R_FAILED, R_FULL (no frame sent), R_BAD_WORD
+    (the word is left in rx).  Plain twin of kernels.enc_read (test_kernels: bit for bit)."""
+    f = s[S_FLAGS] & ~_PER_CALL
+    s[S_FLAGS] = f
+    left = s[S_LEFT] - 1
+    if s[S_BUSY] != 0 or s[S_PRIMED] == 0 or left < 0:
+        return R_FULL
+    s[S_LEFT] = left
+    cs = bus[0]
+    cs(0)
+    bus[1](bus[2], bus[3])
+    cs(1)
+    w = (rx[0] << 8) | rx[1]
+    p = w ^ (w >> 8)
+    p ^= p >> 4
+    p ^= p >> 2
+    p ^= p >> 1
+    c = w & _DATA
+    if p & 1 or w & _EF or c == 0:
+        # a bad word (parity, EF: recovery frames) or count 0 (the stuck-low check)
+        return R_BAD_WORD
+    if f & _DIAG_INVALID:
+        # FS §7 validity rule: OCF = 1 and COF = 0 required (AS5048A._fail, written out)
+        a = s[S_AGE]
+        if a < _AGE_CAP:
+            a += 1
+            s[S_AGE] = a
+        if a > STALE_AFTER:
+            f |= F_STALE
+        s[S_FLAGS] = f
+        return R_FAILED
+    if c == s[S_COUNT]:
+        n = s[S_SAME]
+        if n < FROZEN_AFTER:
+            n += 1
+            s[S_SAME] = n
+            if n == FROZEN_AFTER:
+                s[S_FROZEN] += 1
+                f |= F_FROZEN
+    else:
+        s[S_SAME] = 0
+        f &= ~F_FROZEN
+        s[S_COUNT] = c
+        s[S_MDEG] = counts_mdeg_plain(c, s[S_ZERO], s[S_SIGN])   # once per new count
+    s[S_AGE] = 0
+    s[S_FLAGS] = f & ~F_STALE
+    return c
+
+
+enc_read = _K.enc_read or enc_read_plain
 
 
 def command(addr, read):
@@ -138,32 +206,36 @@ class AS5048A:
         self._wr = spi.write_readinto
         self._tx = bytearray(2)
         self._rx = bytearray(2)
-        self._tx_angle = bytearray(b"\xff\xff")   # CMD_READ_ANGLE, never written
+        # what enc_read() needs to send a READ_ANGLE frame (the frame bytes are never written)
+        self._bus = (self._cs, self._wr, bytearray(b"\xff\xff"), self._rx)
         cs.value(1)
+        s = array("i", [0] * S_WORDS)
+        self._s = s
         self.diag_period = diag_period  # 0 disables the interleaved DIAG read
-        self._diag_left = 0             # 0 -> next read() interleaves a DIAG read
-        self._primed = 0                # 1 when the last frame sent was CMD_READ_ANGLE
-        self._busy = 0                  # set by diagnose() while it owns the bus
-        self.count = -1                 # last good 14-bit count (-1 = none yet)
-        self.age = 0                    # calls since the last good count
-        self.flags = F_NO_DIAG
+        s[S_LEFT] = 0                   # 0 -> next read() interleaves a DIAG read
+        s[S_COUNT] = -1
+        s[S_FLAGS] = F_NO_DIAG
+        s[S_SIGN] = 1
         self.parity_errors = 0          # MISO words failing parity
         self.ef_events = 0              # responses with EF = 1
         self.framing_errors = 0         # framing errors reported by the device (error bit 0)
         self.command_errors = 0         # "command invalid" reported by the device (bit 1)
         self.mosi_parity_errors = 0     # parity errors the device saw in our frames (bit 2)
         self.line_faults = 0            # impossible answers (stuck/floating MISO)
-        self.frozen_events = 0          # transitions into F_FROZEN
         self.diag_faults = 0            # diagnostics reads with OCF = 0 or COF = 1
         self.busy_skips = 0             # read() calls skipped because diagnose() held the bus
         self.last_error = 0             # last error-register bits read
         self.diag = -1                  # last diagnostics word (bits 13..0), -1 = none
         self.agc = -1
         self.magnitude = -1
-        self.zero = 0
-        self.sign = 1
-        self.mdeg = 0                   # angle_mdeg() of the last good count, kept by read()
-        self._same = 0
+
+    def __getattr__(self, name):
+        # Only called for names that are no instance attribute: the state words' public names
+        # (_STATE_NAMES).  Not for the tick, which reads self._s itself.
+        i = _STATE_NAMES.get(name)
+        if i is None:
+            raise AttributeError(name)
+        return self._s[i]
 
     # --- bus -----------------------------------------------------------------------------------
     def _xfer(self, cmd):
@@ -181,7 +253,8 @@ class AS5048A:
         d &= _DATA
         self.diag = d
         self.agc = d & DIAG_AGC_MASK
-        f = self.flags & ~_DIAG_FLAGS
+        s = self._s
+        f = s[S_FLAGS] & ~_DIAG_FLAGS
         if not d & DIAG_OCF:
             f |= F_DIAG_OCF
         if d & DIAG_COF:
@@ -192,7 +265,7 @@ class AS5048A:
             f |= F_DIAG_MAGNET_LOW
         if f & (F_DIAG_OCF | F_DIAG_COF):
             self.diag_faults += 1
-        self.flags = f
+        s[S_FLAGS] = f
 
     def _diag_frames(self):
         """Two frames: READ_DIAG, then READ_ANGLE (whose answer is the DIAG word).
@@ -203,10 +276,10 @@ class AS5048A:
         """
         w = self._xfer(CMD_READ_DIAG)
         d = self._xfer(CMD_READ_ANGLE)
-        self._primed = 1
+        self._s[S_PRIMED] = 1
         if not parity_ok(d):
             self.parity_errors += 1
-            self.flags |= F_PARITY
+            self._s[S_FLAGS] |= F_PARITY
         elif not d & _EF:
             self._apply_diag(d)
         return w
@@ -217,18 +290,19 @@ class AS5048A:
         Sends 0x4001 then 0xFFFF: the second frame's answer is the error register and the
         pipeline is left primed with an angle read.  Returns False if the answer is impossible.
         """
+        s = self._s
         self.ef_events += 1
-        self.flags |= F_ERROR_FLAG
+        s[S_FLAGS] |= F_ERROR_FLAG
         self._xfer(CMD_READ_ERROR)
         e = self._xfer(CMD_READ_ANGLE)
-        self._primed = 1
+        s[S_PRIMED] = 1
         if not parity_ok(e):
             self.parity_errors += 1
-            self.flags |= F_PARITY
+            s[S_FLAGS] |= F_PARITY
             return True  # the read still cleared the register; retry the angle
         if e & _ERR_UNDEFINED:
             self.line_faults += 1
-            self.flags |= F_LINE
+            s[S_FLAGS] |= F_LINE
             return False
         e &= 7
         self.last_error = e
@@ -243,67 +317,47 @@ class AS5048A:
     # --- tick ----------------------------------------------------------------------------------
     def read(self):
         """Angle count 0..16383, or -1 if no valid angle was obtained this call (tick-safe)."""
-        f = self.flags & ~_PER_CALL
-        self.flags = f
-        left = self._diag_left - 1
-        if self._busy or not self._primed or left < 0:
-            return self._read_full()
         # The tick's common path (2-4 encoders per tick): one READ_ANGLE frame, its answer
-        # checked and turned into a count by one kernel call (parity, EF, data bits).
-        self._diag_left = left
+        # checked, the frozen check and the mdeg update, all in one kernel call (enc_read).
+        c = enc_read(self._s, self._rx, self._bus)
+        if c >= R_FAILED:
+            return c
+        if c == R_FULL:
+            return self._read_full()
         rx = self._rx
-        self._cs(0)
-        self._wr(self._tx_angle, rx)
-        self._cs(1)
-        c = angle_word(rx)
-        if c <= 0:
-            # a bad word (parity, EF: recovery frames) or count 0 (the stuck-low check)
-            return self._read_word((rx[0] << 8) | rx[1], 0)
-        if f & _DIAG_INVALID:
-            return self._fail()  # FS §7 validity rule: OCF = 1 and COF = 0 required
-        if c == self.count:
-            if self._same < FROZEN_AFTER:
-                self._same += 1
-                if self._same == FROZEN_AFTER:
-                    self.frozen_events += 1
-                    f |= F_FROZEN
-        else:
-            self._same = 0
-            f &= ~F_FROZEN
-            self.count = c
-            self.mdeg = counts_mdeg(c, self.zero, self.sign)   # once per new count
-        self.age = 0
-        self.flags = f & ~F_STALE
-        return c
+        return self._read_word((rx[0] << 8) | rx[1], 0)
 
     def _read_full(self):
         """read() when the pipeline is not primed, diagnose() holds the bus, or a DIAG read
-        is due."""
-        if self._busy:
+        is due (enc_read cleared the per-call flags and sent no frame)."""
+        s = self._s
+        if s[S_BUSY]:
             self.busy_skips += 1
-            self.flags |= F_BUSY
+            s[S_FLAGS] |= F_BUSY
             return self._fail()
-        if not self._primed:
+        if not s[S_PRIMED]:
             self._xfer(CMD_READ_ANGLE)  # first answer after another command is stale (FS §4)
-            self._primed = 1
+            s[S_PRIMED] = 1
         diag_done = 0
-        left = self._diag_left - 1
+        left = s[S_LEFT] - 1
         if self.diag_period > 0 and left < 0:
-            self._diag_left = self.diag_period - 1
+            s[S_LEFT] = self.diag_period - 1
             w = self._diag_frames()  # the angle addressed last call
             diag_done = 1
         else:
-            if self.diag_period > 0:
-                self._diag_left = left
+            # no DIAG read due; with diag_period 0 none ever is, so the next calls take the
+            # common path (the same frame and checks as this one)
+            s[S_LEFT] = left if self.diag_period > 0 else _NO_DIAG_LEFT
             w = self._xfer(CMD_READ_ANGLE)
         return self._read_word(w, diag_done)
 
     def _read_word(self, w, diag_done):
+        s = self._s
         tries = 0
         while True:
             if not parity_ok(w):
                 self.parity_errors += 1
-                self.flags |= F_PARITY
+                s[S_FLAGS] |= F_PARITY
             elif w & _EF:
                 if not self._clear_error():
                     return self._fail()
@@ -318,21 +372,21 @@ class AS5048A:
             # MISO stuck low reads as a perfect "angle 0" (parity even, EF 0).  A real count of
             # exactly 0 is rare, so confirm it with a DIAG read (OCF = 0 on a dead line).
             self._diag_frames()
-        if self.flags & _DIAG_INVALID:
+        if s[S_FLAGS] & _DIAG_INVALID:
             return self._fail()  # FS §7 validity rule: OCF = 1 and COF = 0 required
-        if c == self.count:
-            if self._same < FROZEN_AFTER:
-                self._same += 1
-                if self._same == FROZEN_AFTER:
-                    self.frozen_events += 1
-                    self.flags |= F_FROZEN
+        if c == s[S_COUNT]:
+            if s[S_SAME] < FROZEN_AFTER:
+                s[S_SAME] += 1
+                if s[S_SAME] == FROZEN_AFTER:
+                    s[S_FROZEN] += 1
+                    s[S_FLAGS] |= F_FROZEN
         else:
-            self._same = 0
-            self.flags &= ~F_FROZEN
-            self.count = c
+            s[S_SAME] = 0
+            s[S_FLAGS] &= ~F_FROZEN
+            s[S_COUNT] = c
             self._update_mdeg()         # precomputed once per new count, not per use
-        self.age = 0
-        self.flags &= ~F_STALE
+        s[S_AGE] = 0
+        s[S_FLAGS] &= ~F_STALE
         return c
 
     def stagger(self, calls):
@@ -340,13 +394,14 @@ class AS5048A:
         tick runs): the hardware layer spreads the encoders' DIAG frames over different ticks
         so that no tick pays for two of them."""
         if self.diag_period > 0:
-            self._diag_left = calls % self.diag_period
+            self._s[S_LEFT] = calls % self.diag_period
 
     def _fail(self):
-        if self.age < _AGE_CAP:
-            self.age += 1
-        if self.age > STALE_AFTER:
-            self.flags |= F_STALE
+        s = self._s
+        if s[S_AGE] < _AGE_CAP:
+            s[S_AGE] += 1
+        if s[S_AGE] > STALE_AFTER:
+            s[S_FLAGS] |= F_STALE
         return -1
 
     # --- background ----------------------------------------------------------------------------
@@ -356,12 +411,13 @@ class AS5048A:
         Owns the bus for 3 frames; a read() that preempts it (hard-timer tick) skips its frame
         and sets F_BUSY instead of corrupting the pipeline.  Leaves the pipeline primed.
         """
-        self._busy = 1
+        s = self._s
+        s[S_BUSY] = 1
         self._xfer(CMD_READ_DIAG)
         d = self._xfer(CMD_READ_MAGNITUDE)
         m = self._xfer(CMD_READ_ANGLE)
-        self._primed = 1
-        self._busy = 0
+        s[S_PRIMED] = 1
+        s[S_BUSY] = 0
         if parity_ok(m) and not m & _EF:
             self.magnitude = m & _DATA
         if not parity_ok(d):
@@ -374,20 +430,24 @@ class AS5048A:
 
     def set_zero(self, count, sign=1):
         """Software zero: angle_mdeg() is (count - zero) * sign in mdeg (never burns OTP)."""
-        self.zero = count & _DATA
-        self.sign = -1 if sign < 0 else 1
+        s = self._s
+        s[S_ZERO] = count & _DATA
+        s[S_SIGN] = -1 if sign < 0 else 1
         self._update_mdeg()
 
     def angle_mdeg(self):
         """Last good angle in mdeg relative to the zero, wrapped to [-180000, 180000).  read()
-        and set_zero() keep the same value in the attribute .mdeg, which the tick reads."""
-        if self.count < 0:
+        and set_zero() keep the same value in the state word S_MDEG (.mdeg), which the tick
+        reads."""
+        s = self._s
+        if s[S_COUNT] < 0:
             return 0
-        a = counts_to_mdeg(self.count, self.zero)
-        if self.sign < 0 and a != -180000:
+        a = counts_to_mdeg(s[S_COUNT], s[S_ZERO])
+        if s[S_SIGN] < 0 and a != -180000:
             a = -a
         return a
 
     def _update_mdeg(self):
-        c = self.count
-        self.mdeg = counts_mdeg(c, self.zero, self.sign) if c >= 0 else 0
+        s = self._s
+        c = s[S_COUNT]
+        s[S_MDEG] = counts_mdeg(c, s[S_ZERO], s[S_SIGN]) if c >= 0 else 0

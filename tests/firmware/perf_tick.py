@@ -52,6 +52,7 @@ from firmware.compat import ticks_us, ticks_diff, IS_MICROPYTHON, HAVE_VIPER
 from firmware import kernels as K
 from firmware import params as P
 from firmware.control import gait
+from firmware.drivers import as5048a as ENC
 from hil_bench.stand_ins.stub_hw import StubSession, imu_packet, PITCH_MDEG
 from hil_bench.stand_ins.session import Session
 from hil_bench.stand_ins.scripted_pilot import DEFAULT_SESSION, ANY
@@ -471,11 +472,14 @@ def residue(costs, n=400):
 
     # --- encoder read, common path (no DIAG frame: the interleave pushed out of the test)
     e = hw.enc[2]
-    e._diag_left = 1 << 20
+    e._s[ENC.S_LEFT] = 1 << 20
     reps, raw, txn = _record(e.read, e._rx, b.enc_spi, n)
     model = (raw * 1000 - txn * costs["enc_txn"]) // n
     m0 = e.mdeg
+    bus = e._bus                       # what the enc_read kernel sends the frame with
+    e._bus = (c1, c2, bus[2], bus[3])
     null = _null_replay(e, "_wr", e.read, e._rx, reps, n)
+    e._bus = bus
     out["encoder_read"] = {"model_ns": model, "null_ns": null, "residue_ns": model - null,
                            "same_work": e.mdeg == m0, "stub_txn_per_call": txn / n,
                            "raw_ns": raw * 1000 // n}
@@ -836,6 +840,7 @@ class _Proxy:
         self._d = drv
         self._acc = acc
         self._k = k
+        self._s = getattr(drv, "_s", None)   # an encoder's state words (DriverHw reads them)
 
     def read(self):
         t0 = ticks_us()
@@ -1149,16 +1154,8 @@ def kernels_equal():
     from firmware.control import spline
     from firmware.control import controller as C
     out = {}
-    if K.angle_word is None:
+    if K.enc_read is None:
         return {"have_viper": False}
-    rx = bytearray(2)
-    bad = 0
-    for w in range(0x10000):
-        rx[0] = w >> 8
-        rx[1] = w & 0xFF
-        if K.angle_word(rx) != ENC.angle_word_plain(rx):
-            bad += 1
-    out["angle_word"] = [0x10000, bad]
     bad = n = 0
     for zero in (0, 5000, 16383):
         for sign in (1, -1):
@@ -1326,6 +1323,13 @@ def kernels_equal():
         import sup_cases
     n, bad, seen = sup_cases.compare(3000, 1, K.sup_pre, K.sup_post)
     out["sup_pre_post"] = [n, bad]
+    try:
+        from tests.firmware import enc_cases
+    except ImportError:
+        import enc_cases
+    n, bad, seen = enc_cases.compare(4000, 1, K.enc_read)
+    out["enc_read"] = [n, bad, seen]        # seen: enc_cases' path bits, 0xffff = every path
+    out["enc_read_words"] = list(enc_cases.every_word(K.enc_read))
     return out
 
 

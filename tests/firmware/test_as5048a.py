@@ -54,17 +54,18 @@ def test_response_parity_examples():
 
 
 def test_angle_mdeg_examples():
+    # the count is set through its state word (.count is read-only, as5048a.S_*)
     _, _, _, enc = make()
-    enc.count = 0x1234
+    enc._s[A.S_COUNT] = 0x1234
     assert enc.angle_mdeg() == 102393           # 102.393 deg
-    enc.count = 0x3FFF
+    enc._s[A.S_COUNT] = 0x3FFF
     assert enc.angle_mdeg() == -22              # 359.978 deg = -0.022 deg
-    enc.count = 0x2000
+    enc._s[A.S_COUNT] = 0x2000
     assert enc.angle_mdeg() == -180000          # 180.000 deg, wrapped to [-180000, 180000)
     enc.set_zero(0x1234)
-    enc.count = 0x1234
+    enc._s[A.S_COUNT] = 0x1234
     assert enc.angle_mdeg() == 0
-    enc.count = 0x1234 + 16
+    enc._s[A.S_COUNT] = 0x1234 + 16
     assert enc.angle_mdeg() == 352              # 16 counts = 0.3515625 deg
     enc.set_zero(0x1234, -1)
     assert enc.angle_mdeg() == -352
@@ -72,7 +73,7 @@ def test_angle_mdeg_examples():
     enc.set_zero(100)
     c = 0
     while c < 16384:
-        enc.count = c
+        enc._s[A.S_COUNT] = c
         d = (c - 100) % 16384
         if d >= 8192:
             d -= 16384
@@ -276,9 +277,9 @@ def test_frozen_value_flagged():
 def test_busy_skip():
     _, _, _, enc = make(5)
     enc.read()
-    enc._busy = 1
+    enc._s[A.S_BUSY] = 1
     assert enc.read() == -1 and enc.flags & A.F_BUSY and enc.busy_skips == 1
-    enc._busy = 0
+    enc._s[A.S_BUSY] = 0
     assert enc.read() == 5
 
 
@@ -332,14 +333,14 @@ def test_mdeg_written_out_equals_counts_to_mdeg_everywhere():
     # both signs, and on a sparse grid for other zeros (includes the +-180 deg wrap)
     bus, cs, stub, enc = make()
     for z, sg, stepc in ((0, 1, 1), (0x1234, -1, 1), (8192, 1, 5), (16383, -1, 5), (1, 1, 7)):
-        enc.zero = z
-        enc.sign = sg
+        enc._s[A.S_ZERO] = z
+        enc._s[A.S_SIGN] = sg
         c = 0
         while c < 16384:
-            enc.count = c
+            enc._s[A.S_COUNT] = c
             enc._update_mdeg()
             assert enc.mdeg == enc.angle_mdeg(), (z, sg, c)
             c += stepc
-    enc.count = -1
+    enc._s[A.S_COUNT] = -1
     enc._update_mdeg()
     assert enc.mdeg == 0

@@ -25,9 +25,7 @@ def test_kernels_present_exactly_where_viper_is():
     assert (K.parity_even is not None) == HAVE_VIPER
     assert (K.pack_record is not None) == HAVE_VIPER
     assert (K.atan2_mdeg is not None) == HAVE_VIPER
-    assert (K.angle_word is not None) == HAVE_VIPER
     assert (K.counts_mdeg is not None) == HAVE_VIPER
-    assert (ENC.angle_word is K.angle_word) == HAVE_VIPER
     assert (ENC.counts_mdeg is K.counts_mdeg) == HAVE_VIPER
     assert (IMU.atan2_mdeg is K.atan2_mdeg) == HAVE_VIPER
     # the drivers use the kernel where it exists
@@ -137,35 +135,6 @@ def test_atan2_viper_equals_plain():
         return
     for y, x in _atan_args(5000):
         assert K.atan2_mdeg(y, x) == FX.atan2_mdeg(y, x), (y, x)
-
-
-def test_angle_word_plain_against_the_frame_fields():
-    # FS §2/§3: bit 15 even parity over the word, bit 14 EF, bits 13..0 the data
-    rx = bytearray(2)
-    w = 0
-    while w < 0x10000:
-        rx[0] = w >> 8
-        rx[1] = w & 0xFF
-        if _popcount(w) % 2:
-            want = -1
-        elif w & 0x4000:
-            want = -2
-        else:
-            want = w & 0x3FFF
-        assert ENC.angle_word_plain(rx) == want
-        w += 1
-
-
-def test_angle_word_viper_equals_plain_on_every_word():
-    if K.angle_word is None:
-        return
-    rx = bytearray(2)
-    w = 0
-    while w < 0x10000:
-        rx[0] = w >> 8
-        rx[1] = w & 0xFF
-        assert K.angle_word(rx) == ENC.angle_word_plain(rx)
-        w += 1
 
 
 def test_counts_mdeg_plain_against_fixed_and_viper_equals_plain():
@@ -689,3 +658,76 @@ def test_supervisor_checks_viper_equals_plain():
         assert bad == 0, (seed, bad)
         union |= seen
     assert union == 0x7FFF, hex(union)   # the inputs reached every trip condition of the checks
+
+
+# --- AS5048A common path (enc_read, docs/performance.md 10.9) ------------------------------
+
+def test_enc_read_present_exactly_where_viper_is():
+    assert (K.enc_read is not None) == HAVE_VIPER
+    assert (ENC.enc_read is K.enc_read) == HAVE_VIPER
+
+
+def test_enc_read_plain_against_reference_and_viper_equals_plain():
+    # enc_cases.py: random and edge states (every flag, busy, not primed, DIAG due, age at the
+    # stale limit and the cap, the frozen counter at FROZEN_AFTER - 1 and FROZEN_AFTER, zeros at
+    # the wrap, both signs) and MISO words (parity errors, EF, count 0, the +-180 degree wrap);
+    # the plain twin against a reference from the driver's rules, the kernel against the twin
+    # (return value, every state word, the bus calls, rx); without viper the twin runs against
+    # itself and the reference
+    import enc_cases
+
+    kern = K.enc_read or ENC.enc_read_plain
+    union = 0
+    for seed in (1, 2, 3):
+        n, bad, seen = enc_cases.compare(4000, seed, kern)
+        assert bad == 0, (seed, bad)
+        union |= seen
+    assert union == 0xFFFF, hex(union)   # every path of the contract was taken
+
+
+def test_enc_read_every_word():
+    # FS §2/§3 on all 65 536 MISO words (bit 15 even parity over the word, bit 14 EF, bits
+    # 13..0 the data), the kernel and the twin against the frame fields
+    import enc_cases
+
+    n, bad = enc_cases.every_word(K.enc_read or ENC.enc_read_plain)
+    assert n == 0x10000 and bad == 0, bad
+
+
+def test_enc_read_edge_words():
+    # hand-picked: each result code, the EF bit with good parity, a parity error on a valid
+    # count, count 0, the largest count, and the frozen transition at exactly FROZEN_AFTER
+    import enc_cases
+
+    kern = K.enc_read or ENC.enc_read_plain
+    for fn in (kern, ENC.enc_read_plain):
+        b = enc_cases.Bus()
+        s = array("i", [0] * ENC.S_WORDS)
+        s[ENC.S_PRIMED] = 1
+        s[ENC.S_LEFT] = 10
+        s[ENC.S_COUNT] = -1
+        s[ENC.S_SIGN] = 1
+        b.word = 0x9234                           # 0x1234, even parity (FS §10)
+        assert fn(s, b.rx, b.t) == 0x1234
+        assert s[ENC.S_MDEG] == 102393 and s[ENC.S_LEFT] == 9
+        assert b.log == [0, 2 + 0xFFFF, 1]
+        b.word = 0x1234                           # the same count, parity bit cleared
+        assert fn(s, b.rx, b.t) == ENC.R_BAD_WORD
+        b.word = 0x5234                           # EF with even parity
+        assert fn(s, b.rx, b.t) == ENC.R_BAD_WORD
+        b.word = 0x0000                           # count 0 (stuck-low check)
+        assert fn(s, b.rx, b.t) == ENC.R_BAD_WORD
+        b.word = 0x3FFF                           # the largest count (14 ones: PAR 0)
+        assert fn(s, b.rx, b.t) == 0x3FFF and s[ENC.S_MDEG] == -22
+        s[ENC.S_SAME] = ENC.FROZEN_AFTER - 1
+        f0 = s[ENC.S_FROZEN]
+        assert fn(s, b.rx, b.t) == 0x3FFF
+        assert s[ENC.S_FLAGS] & ENC.F_FROZEN and s[ENC.S_FROZEN] == f0 + 1
+        assert fn(s, b.rx, b.t) == 0x3FFF and s[ENC.S_FROZEN] == f0 + 1
+        s[ENC.S_FLAGS] |= ENC.F_DIAG_COF | ENC.F_PARITY
+        s[ENC.S_AGE] = ENC.STALE_AFTER
+        assert fn(s, b.rx, b.t) == ENC.R_FAILED
+        assert s[ENC.S_FLAGS] == ENC.F_DIAG_COF | ENC.F_FROZEN | ENC.F_STALE
+        s[ENC.S_BUSY] = 1
+        n = len(b.log)
+        assert fn(s, b.rx, b.t) == ENC.R_FULL and len(b.log) == n   # no frame sent
