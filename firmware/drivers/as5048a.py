@@ -211,7 +211,9 @@ class AS5048A:
         cs.value(1)
         s = array("i", [0] * S_WORDS)
         self._s = s
-        self.diag_period = diag_period  # 0 disables the interleaved DIAG read
+        # 0 disables the interleaved DIAG read; fixed after construction (with 0, _read_full
+        # parks S_LEFT at _NO_DIAG_LEFT)
+        self.diag_period = diag_period
         s[S_LEFT] = 0                   # 0 -> next read() interleaves a DIAG read
         s[S_COUNT] = -1
         s[S_FLAGS] = F_NO_DIAG
