@@ -153,10 +153,12 @@ _SV_SF_KNEE_LOCK_L = const(0x2000)
 _SV_SF_KNEE_WARN = const(0x20000)
 _SV_SF_LOG = const(0x40000)
 _SV_SF_PILOT = const(0x80000)
+_SV_WARN_SHIFT = const(15)     # supervisor faults_word(): the record's faults field (log())
+_SV_FIRST_SHIFT = const(26)
 
 
 # The log record's fields copied from meas[] and out[] (record index, source index), as bytes;
-# _LOG_MAP below joins them for the gather_log kernel
+# _LOG_MAP below joins them for sdlog.sd_put (DriverHw.log)
 _LOG_FROM_MEAS = bytes((
     _SD_I_HIP_L, _L_M_HIP_L, _SD_I_HIP_R, _L_M_HIP_R, _SD_I_KNEE_L, _L_M_KNEE_L,
     _SD_I_KNEE_R, _L_M_KNEE_R, _SD_I_PITCH, _L_M_PITCH,
@@ -175,7 +177,8 @@ N_LOG_FROM_OUT = const(6)
 
 def gather_log_plain(dst, meas, out, pairs):
     """dst[pairs[i]] = meas[pairs[i + 1]] (out[pairs[i + 1] & 0x7F] where bit 7 is set) for
-    each byte pair up to the 0xFF that ends pairs: the plain twin of kernels.gather_log."""
+    each byte pair up to the 0xFF that ends pairs (sdlog.sd_put's first step; the reference of
+    its test, and log()'s path for a loop never attach()ed)."""
     i = 0
     while pairs[i] != 0xFF:
         j = pairs[i + 1]
@@ -274,6 +277,8 @@ def _check_copies():
         (_SV_SF_KNEE_WARN, SV.SF_KNEE_WARN),
         (_SV_SF_LOG, SV.SF_LOG),
         (_SV_SF_PILOT, SV.SF_PILOT),
+        (_SV_WARN_SHIFT, SV.WARN_SHIFT),
+        (_SV_FIRST_SHIFT, SV.FIRST_SHIFT),
     ):
         if copy != orig:
             raise ImportError("hw: a local constant copy is out of date")
@@ -319,7 +324,6 @@ class DriverHw:
         self._t_start = 0
         self.tick_us = 0
         self.param_saved_seq = 0       # param_seq of the last set the store confirmed written
-        self.uptime_ms = 0
         self.sensor_flags = 0
         self._bg_flags = 0             # set by background() (log backlog, BLE stream errors)
         self._link_errs = 0
@@ -332,10 +336,16 @@ class DriverHw:
         self._pop = link.pop_event if link is not None else None
         self._link_tick = link.tick if link is not None else None
         self._bat_tick = battery.tick if battery is not None else None
-        self._gather_log = _K.gather_log or gather_log_plain
+        # the log record: gathered from meas[] / out[] and stored in the SD ring in one call
+        # (sdlog.sd_put: the viper kernel or its plain twin); SdLog.append where it returns 0
+        self._sd_put = SD.sd_put
+        self._sd_ring = sdlog.ring
+        self._sd_t = sdlog._t
+        self._log_src = None           # (meas, out, _LOG_MAP) of the loop, at attach()
 
     def attach(self, loop):
         self.loop = loop
+        self._log_src = (loop.meas, loop.out, _LOG_MAP)
 
     # ------------------------------------------------------------------ tick side
     def pop_event(self):
@@ -539,17 +549,27 @@ class DriverHw:
         knees = self.knees
         r[_SD_I_KNEE_LOCK_L] = knees[0].lock_state
         r[_SD_I_KNEE_LOCK_R] = knees[1].lock_state
-        # the measurement and output fields: one kernel call instead of 17 stores
-        self._gather_log(r, loop.meas, loop.out, _LOG_MAP)
         r[_SD_I_TICK_US] = self.tick_us
         link = self.link
         r[_SD_I_BUTTONS] = link.held if link is not None else 0
-        r[_SD_I_EVENT] = self._last_event
-        self._last_event = 0
-        r[_SD_I_FAULTS] = loop.sup.faults_word()   # docs/safety.md "Log word"
+        e = self._last_event
+        r[_SD_I_EVENT] = e
+        if e:
+            self._last_event = 0
+        # supervisor faults_word() written out (docs/safety.md "Log word"): no call per tick
+        sup = loop.sup
+        r[_SD_I_FAULTS] = (sup.trips | (sup.warn_seen << _SV_WARN_SHIFT)
+                           | (sup.first_code << _SV_FIRST_SHIFT))
         r[_SD_I_PARAM_SEQ] = loop.running_seq
-        self._sd_append(r)
-        self.uptime_ms += 1
+        # the 17 measurement and output fields gathered from meas[] / out[] and the record
+        # stored in the SD ring (its block opened and closed there): one kernel call.  0: a
+        # flush request, a stopped log or a loss to record: SdLog.append's Python path.
+        src = self._log_src
+        if src is None:                # a loop that was never attach()ed: no tuple made here
+            gather_log_plain(r, loop.meas, loop.out, _LOG_MAP)
+            self._sd_append(r)
+        elif not self._sd_put(self._sd_ring, self._sd_t, r, src):
+            self._sd_append(r)
         if self._ticks_us is not None:
             # duration of this tick up to here (the scheduler measures the whole tick itself)
             d = self._ticks_us() - self._t_start
@@ -669,7 +689,7 @@ class DriverHw:
             "pilot_ok": link.pilot_ok if link else 0, "held": link.held if link else 0,
             "pilot_age_ms": min(link.pilot_age_ms, 65535) if link else 65535,
             "log_lost": self.sd.lost, "log_flags": self.sd.flags & 0xFF,
-            "uptime_s": self.uptime_ms // 1000, "param_saved_seq": self.param_saved_seq,
+            "uptime_s": loop.ticks // 1000, "param_saved_seq": self.param_saved_seq,
             "running_seq": loop.running_seq, "running_crc": loop.running_crc,
             "commit_states": loop.commit_states,
         }

@@ -444,19 +444,6 @@ def rpdo_pack(st: ptr32, t0: int, t1: int, buf: ptr8) -> int:
     return rest
 
 @micropython.viper
-def gather_log(dst: ptr32, meas: ptr32, out: ptr32, pairs: ptr8):
-    # firmware/hw.py gather_log_plain: dst[pairs[i]] = meas[pairs[i + 1]], or out[... & 0x7F]
-    # where bit 7 is set, for each byte pair up to the 0xFF that ends pairs
-    i = 0
-    while pairs[i] != 0xFF:
-        j = pairs[i + 1]
-        if j & 0x80:
-            dst[pairs[i]] = out[j & 0x7F]
-        else:
-            dst[pairs[i]] = meas[j]
-        i += 2
-
-@micropython.viper
 def dmp_quat(r: ptr8, mount: int, q: ptr32, nd: ptr32) -> int:
     # firmware/drivers/mpu9250.py dmp_quat_plain step for step: the DMP packet in r[1:] ->
     # Q14 quaternion (magnitude window, mounting remap) into q[0..3] and the pitch's atan2
@@ -935,6 +922,99 @@ def sup_post(out: ptr32, s: ptr32, k: ptr32, ctl: int) -> int:
         live |= 0x0100                              # T_KNEE_GUARD
     s[16] = live
     return live
+
+# ---- i13log: the log record (docs/performance.md 10.11) -----------------------------------
+@micropython.viper
+def sd_put(ring: ptr8, t: ptr32, rec: ptr32, src) -> int:
+    # firmware/drivers/sdlog.py sd_put_plain step for step: rec's fields from meas[] / out[]
+    # (src = (meas, out, pairs): hw._LOG_MAP's byte pairs, bit 7 = out, 0xFF ends), then the
+    # record packed into the SD ring's open block as pack_record does, the block opened and
+    # closed here (SdLog._t: _T_* below); 0 when the Python path of SdLog.append must do it
+    # (t[3] == 0: flush request, stopped, loss; or the next block not free).  Returns 0, 1
+    # (stored) or 2 (stored, the block closed).
+    meas = ptr32(src[0])
+    out = ptr32(src[1])
+    pairs = ptr8(src[2])
+    i = 0
+    while pairs[i] != 0xFF:
+        j = pairs[i + 1]
+        if j & 0x80:
+            rec[pairs[i]] = out[j & 0x7F]
+        else:
+            rec[pairs[i]] = meas[j]
+        i += 2
+    if t[3] == 0:                                   # _T_GO
+        return 0
+    b = t[0]                                        # _T_FILL
+    n = t[1]                                        # _T_NREC
+    base = b * 512
+    if n == 0:
+        if t[8 + b] != 0:                           # _T_STATE + b: not free (ring full)
+            return 0
+        v = t[4]                                    # _T_LOST: the loss count in the header
+        ring[base + 8] = v
+        ring[base + 9] = v >> 8
+        ring[base + 10] = v >> 16
+        ring[base + 11] = v >> 24
+    off = base + 16 + n * 82
+    v = rec[0]
+    ring[off] = v
+    ring[off + 1] = v >> 8
+    ring[off + 2] = v >> 16
+    ring[off + 3] = v >> 24
+    v = rec[1]
+    ring[off + 4] = v
+    ring[off + 5] = v >> 8
+    ring[off + 6] = v >> 16
+    ring[off + 7] = v >> 24
+    ring[off + 8] = rec[2]
+    ring[off + 9] = rec[3]
+    ring[off + 10] = rec[4]
+    ring[off + 11] = rec[5]
+    i = 6
+    o = off + 12
+    while i <= 20:
+        v = rec[i]
+        ring[o] = v
+        ring[o + 1] = v >> 8
+        ring[o + 2] = v >> 16
+        ring[o + 3] = v >> 24
+        o += 4
+        i += 1
+    v = rec[21]
+    if (v >> 31) & 1:
+        v = 0
+    elif v > 65535:
+        v = 65535
+    ring[off + 72] = v
+    ring[off + 73] = v >> 8
+    ring[off + 74] = rec[22]
+    ring[off + 75] = rec[23]
+    v = rec[24]
+    ring[off + 76] = v
+    ring[off + 77] = v >> 8
+    ring[off + 78] = v >> 16
+    ring[off + 79] = v >> 24
+    v = rec[25]
+    ring[off + 80] = v
+    ring[off + 81] = v >> 8
+    n += 1
+    t[2] = t[2] + 1                                 # _T_RECORDS
+    if n < 6:
+        t[1] = n
+        return 1
+    ring[base + 12] = 6                             # _OFF_COUNT
+    ring[base + 13] = t[5]                          # _OFF_FLAGS: _T_BFLAGS
+    t[5] = 0
+    t[1] = 0
+    t[8 + b] = 1                                    # _ST_FULL: the background's now
+    t[7] = t[7] + 1                                 # _T_CLOSED
+    b += 1
+    if b >= t[6]:                                   # _T_RB
+        b = 0
+    t[0] = b
+    return 2
+# ---- end i13log ---------------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -945,12 +1025,12 @@ pd_torque = None
 can_drain = None
 can_post = None
 rpdo_pack = None
-gather_log = None
 dmp_quat = None
 pack_record = None
 atan2_mdeg = None
 sup_pre = None
 sup_post = None
+sd_put = None       # i13log (10.11)
 
 if HAVE_VIPER:
     try:
@@ -973,10 +1053,10 @@ if HAVE_VIPER:
     can_drain = _ns["can_drain"]
     can_post = _ns["can_post"]
     rpdo_pack = _ns["rpdo_pack"]
-    gather_log = _ns["gather_log"]
     dmp_quat = _ns["dmp_quat"]
     pack_record = _ns["pack_record"]
     atan2_mdeg = _ns["atan2_mdeg"]
     sup_pre = _ns["sup_pre"]
     sup_post = _ns["sup_post"]
+    sd_put = _ns["sd_put"]          # i13log (10.11)
     _ns = None

@@ -505,11 +505,7 @@ def _result(ctx, case):
     # drain the log as run.py does, then account for every record
     sd = b.hw.sd
     b.drain_log()
-    from firmware.drivers import sdlog as SDL
-
-    off = getattr(SDL, "_OFF_COUNT", 12)     # record count in a block header (sdlog.md)
-    in_ram = sd._nrec + sum(sd.ring[k * SDL.BLOCK_SIZE + off] for k in range(sd.ring_blocks)
-                            if sd._state[k])
+    in_ram = sd.in_ram()                     # the open block's and the full blocks' records
     image = b.sd_twin.image(LOG_FIRST_BLOCK, max(0, sd.next_block - LOG_FIRST_BLOCK) + 2)
     records, lrep = logfmt.decode(image, LOG_FIRST_BLOCK)
     decoded = len(records)

@@ -66,7 +66,7 @@ def build_report(sc, b, runner, m, image, plant, seed, realtime):
         "faults": {"injected": injected, "detected": detected,
                    "fault_bits": int(b.loop.fault_bits), "sensor_flags": int(b.hw.sensor_flags)},
         "log": {"records": log.get("records", 0), "lost": int(b.hw.sd.lost),
-                "appended": int(b.hw.sd.records), "error": log.get("error")},
+                "appended": int(b.hw.sd.accepted()), "error": log.get("error")},
         "app": {"pushes": runner.pushes},
         "scenario_log": runner.log,
     }

@@ -18,6 +18,7 @@
 # Tick/background sharing: a block's state byte is set 0 -> 1 only by the tick (block complete)
 # and 1 -> 0 only by the background (block on the card), so neither side needs a lock.
 import struct
+from array import array
 
 from firmware.compat import const
 from firmware import kernels as _K
@@ -188,6 +189,69 @@ IOCTL_BUSY = const(0x50)
 _ST_FREE = const(0)
 _ST_FULL = const(1)
 
+# The tick side's ring bookkeeping, in one array('i') (SdLog._t) that the sd_put kernel reads
+# and writes (docs/performance.md 10.11).  Slot numbers are spelled out in the kernel: keep them.
+_T_FILL = const(0)      # ring block being filled
+_T_NREC = const(1)      # records in it
+_T_RECORDS = const(2)   # records accepted into the ring (accepted())
+_T_GO = const(3)        # 1: sd_put may store, open and close blocks alone: no flush request,
+#                         not stopped, no loss since the last block was opened (then .lost is
+#                         _T_LOST); 0: SdLog.append's Python path does it (and sets _T_GO again)
+_T_LOST = const(4)      # .lost when the last block was opened: the next header's loss count
+_T_BFLAGS = const(5)    # BF_* of the block being filled
+_T_RB = const(6)        # ring_blocks
+_T_CLOSED = const(7)    # blocks closed by the tick since boot (pending() = that - _freed)
+_T_STATE = const(8)     # + b: block b's state, _ST_FREE / _ST_FULL (set 0 -> 1 only by the
+#                         tick, 1 -> 0 only by the background)
+
+
+def sd_put_plain(ring, t, rec, src):
+    """The plain twin of kernels.sd_put: rec's fields gathered from src = (meas, out, pairs)
+    (pairs: hw._LOG_MAP, byte pairs (record index, source index, bit 7 = out), 0xFF at the
+    end), then, while t[_T_GO], the record stored in the open ring block (opened and closed
+    here) as SdLog.append stores it.  Returns 0 (not stored: SdLog.append must take it), 1
+    (stored) or 2 (stored and the block closed)."""
+    meas = src[0]
+    out = src[1]
+    pairs = src[2]
+    i = 0
+    while pairs[i] != 0xFF:
+        j = pairs[i + 1]
+        if j & 0x80:
+            rec[pairs[i]] = out[j & 0x7F]
+        else:
+            rec[pairs[i]] = meas[j]
+        i += 2
+    if not t[_T_GO]:
+        return 0
+    b = t[_T_FILL]
+    n = t[_T_NREC]
+    base = b * BLOCK_SIZE
+    if n == 0:
+        if t[_T_STATE + b] != _ST_FREE:
+            return 0
+        struct.pack_into("<I", ring, base + _OFF_LOST, t[_T_LOST])
+    pack_record(ring, base + HEADER_SIZE + n * _REC_SIZE, rec)
+    n += 1
+    t[_T_RECORDS] += 1
+    if n < _REC_PER_BLOCK:
+        t[_T_NREC] = n
+        return 1
+    ring[base + _OFF_COUNT] = n
+    ring[base + _OFF_FLAGS] = t[_T_BFLAGS]
+    t[_T_BFLAGS] = 0
+    t[_T_NREC] = 0
+    t[_T_STATE + b] = _ST_FULL
+    t[_T_CLOSED] += 1
+    b += 1
+    if b >= t[_T_RB]:
+        b = 0
+    t[_T_FILL] = b
+    return 2
+
+
+sd_put = _K.sd_put or sd_put_plain
+
 
 def block_crc(buf, base=0):
     return _crc32(memoryview(buf)[base:base + CRC_OFFSET]) & 0xFFFFFFFF
@@ -231,17 +295,15 @@ class SdLog:
         if ring is not None:                 # boot: memory of unknown content
             for b in range(ring_blocks):
                 self._mv[b * BLOCK_SIZE:(b + 1) * BLOCK_SIZE] = self._bounce
-        self._state = bytearray(ring_blocks)   # _ST_FREE / _ST_FULL
         self._sealed = bytearray(ring_blocks)  # background: header+CRC already computed
-        # tick side
-        self._fill = 0          # ring block being filled
-        self._nrec = 0          # records in it
-        self._bflags = BF_SESSION_START
-        self._lost_at_open = 0
+        # tick side: fill block, records in it, accepted, block states ... (_T_* above)
+        t = array("i", [0] * (_T_STATE + ring_blocks))
+        t[_T_BFLAGS] = BF_SESSION_START
+        t[_T_RB] = ring_blocks
+        self._t = t
         self._flush_req = 0
         self.stopped = 0
         self.lost = 0           # records dropped (ring full, or after the card stopped)
-        self.records = 0        # records accepted into the ring
         # background side
         self._wr = 0            # next ring block to write
         self.next_block = first_block
@@ -251,12 +313,14 @@ class SdLog:
         self.blocks_written = 0
         self.busy_skips = 0
         self._end_queued = 0    # close() has queued the session's end block
+        self._freed = 0         # blocks handed back to the tick (pending(): see _T_CLOSED)
         # parameter dump (background only): one block, written before the next ring block
         self._pbuf = bytearray(BLOCK_SIZE)
         self.params_pending = 0
         self.params_written = 0
         if resume:
             self.resume()
+        self._go()
 
     # ------------------------------------------------------------------ background
     def _probe(self, k, buf):
@@ -344,7 +408,7 @@ class SdLog:
         written = 0
         while written < self.max_writes:
             b = -1 if self.params_pending else self._wr
-            if b >= 0 and self._state[b] != _ST_FULL:
+            if b >= 0 and self._t[_T_STATE + b] != _ST_FULL:
                 break
             if self.next_block >= self.end_block:
                 self._stop_full()
@@ -374,7 +438,8 @@ class SdLog:
                 self.params_written += 1
             else:
                 self._sealed[b] = 0
-                self._state[b] = _ST_FREE
+                self._t[_T_STATE + b] = _ST_FREE
+                self._freed += 1
                 self._wr = (b + 1) % self.ring_blocks
             self.next_block += 1
             self.seq += 1
@@ -383,26 +448,42 @@ class SdLog:
         return written
 
     def _stop_full(self):
-        # The region is used up: flag, stop, and count what can no longer be stored.
+        # The region is used up: flag, stop, and count what can no longer be stored.  stopped
+        # before _T_GO = 0: a tick between the two sees one or the other and stops.
         self.flags |= F_FULL
         self.stopped = 1
+        t = self._t
+        t[_T_GO] = 0
         self.params_pending = 0
         for b in range(self.ring_blocks):
-            if self._state[b] == _ST_FULL:
+            if t[_T_STATE + b] == _ST_FULL:
                 self.lost += self.ring[b * BLOCK_SIZE + _OFF_COUNT]
-                self._state[b] = _ST_FREE
+                t[_T_STATE + b] = _ST_FREE
+                self._freed += 1
 
     def pending(self):
-        """Blocks waiting in the ring for the card."""
-        n = 0
+        """Blocks waiting in the ring for the card: those the tick closed minus those the
+        background handed back (each counter has one writer, so neither side needs a lock)."""
+        return self._t[_T_CLOSED] - self._freed
+
+    def accepted(self):
+        """Records accepted into the ring since boot."""
+        return self._t[_T_RECORDS]
+
+    def in_ram(self):
+        """Records in the ring, not on the card yet: the open block's and the full blocks'."""
+        t = self._t
+        n = t[_T_NREC]
         for b in range(self.ring_blocks):
-            n += self._state[b]
+            if t[_T_STATE + b]:
+                n += self.ring[b * BLOCK_SIZE + _OFF_COUNT]
         return n
 
     def flush(self):
         """Ask the tick to seal the partial block at its next append(), then write what is
         ready.  Use close() when the tick is stopped."""
         self._flush_req = 1
+        self._t[_T_GO] = 0      # after the request: a tick between the two sees the request
         return self.background()
 
     def close(self, max_calls=64):
@@ -411,65 +492,82 @@ class SdLog:
         log that ended here from one cut short), write everything pending.  Returns what is
         still outstanding (0 = all on the card); call again while the card is busy.  The end
         block is queued once: close() ends the session (a reboot starts the next one)."""
-        if self._nrec:
+        t = self._t
+        if t[_T_NREC]:
             self._close_block(BF_PARTIAL)
         calls = 0
         while not self.stopped:
-            if not self._end_queued and self._state[self._fill] == _ST_FREE:
-                struct.pack_into("<I", self.ring, self._fill * BLOCK_SIZE + _OFF_LOST, self.lost)
-                if self.lost != self._lost_at_open:
-                    self._bflags |= BF_AFTER_LOSS
-                self._lost_at_open = self.lost
+            fill = t[_T_FILL]
+            if not self._end_queued and t[_T_STATE + fill] == _ST_FREE:
+                struct.pack_into("<I", self.ring, fill * BLOCK_SIZE + _OFF_LOST, self.lost)
+                if self.lost != t[_T_LOST]:
+                    t[_T_BFLAGS] |= BF_AFTER_LOSS
+                t[_T_LOST] = self.lost
                 self._close_block(BF_PARTIAL | BF_END)
                 self._end_queued = 1
             if not (self.pending() or self.params_pending) or calls >= max_calls:
                 break
             self.background()
             calls += 1
+        self._go()
         if self.stopped:
             return 0
         return self.pending() + self.params_pending + (0 if self._end_queued else 1)
 
     # ------------------------------------------------------------------ tick
     def _close_block(self, extra):
-        base = self._fill * BLOCK_SIZE
-        self.ring[base + _OFF_COUNT] = self._nrec
-        self.ring[base + _OFF_FLAGS] = self._bflags | extra
-        self._bflags = 0
-        self._nrec = 0
-        self._state[self._fill] = _ST_FULL
-        self._fill = (self._fill + 1) % self.ring_blocks
+        t = self._t
+        b = t[_T_FILL]
+        base = b * BLOCK_SIZE
+        self.ring[base + _OFF_COUNT] = t[_T_NREC]
+        self.ring[base + _OFF_FLAGS] = t[_T_BFLAGS] | extra
+        t[_T_BFLAGS] = 0
+        t[_T_NREC] = 0
+        t[_T_STATE + b] = _ST_FULL
+        t[_T_CLOSED] += 1
+        t[_T_FILL] = (b + 1) % self.ring_blocks
+
+    def _go(self):
+        # _T_GO: may sd_put store alone (no flush request, not stopped, no loss unrecorded)?
+        t = self._t
+        t[_T_GO] = 0 if self._flush_req or self.stopped or self.lost != t[_T_LOST] else 1
 
     def append(self, rec):
         """Tick: log one record (array('i') of N_FIELDS in schema order).  Returns 1 if stored
-        in the ring, 0 if dropped (counted in .lost).  Allocation-free, never raises."""
+        in the ring, 0 if dropped (counted in .lost).  Allocation-free, never raises.
+        (DriverHw.log stores through sd_put first, the same bookkeeping in one kernel call, and
+        comes here when that returns 0.)"""
+        t = self._t
         if self._flush_req:
             self._flush_req = 0
-            if self._nrec:
+            if t[_T_NREC]:
                 self._close_block(BF_PARTIAL)
         if self.stopped:
-            if self._nrec:  # the open block can no longer reach the card either
-                self.lost += self._nrec
-                self._nrec = 0
+            if t[_T_NREC]:  # the open block can no longer reach the card either
+                self.lost += t[_T_NREC]
+                t[_T_NREC] = 0
             self.lost += 1
+            self._go()
             return 0
-        b = self._fill
+        b = t[_T_FILL]
         base = b * BLOCK_SIZE
-        n = self._nrec
+        n = t[_T_NREC]
         if n == 0:
-            if self._state[b] != _ST_FREE:
+            if t[_T_STATE + b] != _ST_FREE:
                 self.lost += 1
                 self.flags |= F_OVERFLOW
+                self._go()
                 return 0
             # open the block: it records the loss count before its first record
             struct.pack_into("<I", self.ring, base + _OFF_LOST, self.lost)
-            if self.lost != self._lost_at_open:
-                self._bflags |= BF_AFTER_LOSS
-                self._lost_at_open = self.lost
+            if self.lost != t[_T_LOST]:
+                t[_T_BFLAGS] |= BF_AFTER_LOSS
+                t[_T_LOST] = self.lost
         pack_record(self.ring, base + HEADER_SIZE + n * _REC_SIZE, rec)
         n += 1
-        self._nrec = n
-        self.records += 1
+        t[_T_NREC] = n
+        t[_T_RECORDS] += 1
         if n == _REC_PER_BLOCK:
             self._close_block(0)
+        self._go()
         return 1

@@ -22,6 +22,8 @@
 #               (the emulated boards' bit-for-bit check; test_kernels.py does it under pytest).
 #   residue     the cost model's error per driver call (IMU poll, resting clutch poll, encoder
 #               read): the model's firmware share against the same calls on a null bus.
+#   logparts    the log stage and its parts (DriverHw.log, SdLog.append, the kernels) timed alone
+#               on a booted session, ns per call (docs/performance.md 10.11).
 #   clock       consecutive ticks_us() reads: steps back and jumps (the qemu port's SysTick race).
 #
 # A last argument "plain" runs with the viper kernels switched off (firmware/kernels.py): the
@@ -482,6 +484,98 @@ def residue(costs, n=400):
     return out
 
 
+# ------------------------------------------------------------------ log path, by part
+def _batch_ns(fn, prep, k, args, nb=301):
+    """Median over nb batches of k calls of fn(*args) (0 to 4 arguments, spelled out: no
+    wrapper call in the window; heap locked, prep() untimed between batches), minus an empty
+    window, in ns per call.  A median, so a clock glitch (below) in one batch does not count;
+    1 ns = 1 instruction on the emulated boards."""
+    t = array("i", [0] * nb)
+    e = array("i", [0] * nb)
+    n = len(args)
+    a = args[0] if n > 0 else None
+    b = args[1] if n > 1 else None
+    c = args[2] if n > 2 else None
+    d = args[3] if n > 3 else None
+    for i in range(nb):
+        prep()
+        _lock()
+        t0 = ticks_us()
+        if n == 0:
+            for _ in range(k):
+                fn()
+        elif n == 1:
+            for _ in range(k):
+                fn(a)
+        elif n == 3:
+            for _ in range(k):
+                fn(a, b, c)
+        else:
+            for _ in range(k):
+                fn(a, b, c, d)
+        t[i] = ticks_diff(ticks_us(), t0)
+        t0 = ticks_us()
+        if n == 0:
+            pass
+        e[i] = ticks_diff(ticks_us(), t0)
+        _unlock()
+    return (summary(t)["p50"] - summary(e)["p50"]) * 1000 // k
+
+
+def log_parts():
+    """The log stage (DriverHw.log) and its parts, each timed alone on a booted drivers-stack
+    session (no profile wrappers, no proxies): ns per call (1 ns = 1 instruction on the emulated
+    boards).  Calls are batched by 6, one SD block's worth, and the ring is drained
+    (sd.background(), untimed) between batches."""
+    s = StubSession(session=SESSION)
+    s.run(300)
+    hw = s.hw
+    loop = s.loop
+    sd = hw.sd
+    rec = hw.rec
+    meas = loop.meas
+    outv = loop.out
+    bg = sd.background
+    log = hw.log
+    app = sd.append
+    sup = loop.sup
+    out = {}
+
+    def nothing():
+        pass
+
+    class _E:
+        def m1(self, a):
+            return a
+
+    m1 = _E().m1
+
+    def drain():
+        while bg():
+            pass
+
+    out["log"] = _batch_ns(log, drain, 6, (loop,))
+    out["sd_append"] = _batch_ns(app, drain, 6, (rec,))
+    if hasattr(sd, "pending"):
+        out["sd_pending"] = _batch_ns(sd.pending, nothing, 6, ())
+    out["faults_word"] = _batch_ns(sup.faults_word, nothing, 6, ())
+    from firmware import hw as HW
+    mp = HW._LOG_MAP
+    gl = getattr(K, "gather_log", None)
+    if gl is not None:
+        out["gather_log_kernel"] = _batch_ns(gl, nothing, 6, (rec, meas, outv, mp))
+    put = getattr(hw, "_sd_put", None)
+    if put is not None:
+        out["sd_put"] = _batch_ns(put, drain, 6, (sd.ring, sd._t, rec, (meas, outv, mp)))
+    buf = bytearray(512)
+    pr = K.pack_record
+    if pr is not None:
+        out["pack_record_kernel"] = _batch_ns(pr, nothing, 6, (buf, 16, rec))
+    out["python_call_1arg"] = _batch_ns(m1, nothing, 6, (rec,))
+    out["python_call_0arg"] = _batch_ns(nothing, nothing, 6, ())
+    return out
+
+
 # ------------------------------------------------------------------ ticks
 # The qemu port's ticks_us() (ports/qemu/mcu/arm/ticks.c) reads the SysTick ms count, then the
 # SysTick counter, with no check that the 1 ms interrupt did not come in between: a read at the
@@ -918,7 +1012,11 @@ def profile(costs):
         hw._link_tick = _wrap(acc, ix["sensors.link_tick"], hw._link_tick)[0]
     hw._imu_poll = _wrap(acc, ix["sensors.imu"], hw._imu_poll)[0]
     hw._drive_tick = _wrap(acc, ix["actuators.can_drives"], hw._drive_tick)[2]
-    hw._sd_append = _wrap(acc, ix["log.sdlog"], hw._sd_append)[1]
+    if hasattr(hw, "_sd_put"):
+        # the SD store is one kernel call (sdlog.sd_put, 10.11): gather + pack + ring
+        hw._sd_put = _wrap(acc, ix["log.sdlog"], hw._sd_put)[3]
+    else:
+        hw._sd_append = _wrap(acc, ix["log.sdlog"], hw._sd_append)[1]
     hw.enc = [_Proxy(e, acc, ix["sensors.encoders"]) for e in hw.enc]
     hw.knees = [_Proxy(k, acc, ix["sensors.knees"]) for k in hw.knees]
     if hw.cue is not None:
@@ -1301,25 +1399,45 @@ def kernels_equal():
                     or list(na) != list(nb)):
                 bad += 1
     out["dmp_quat"] = [n, bad]
+    # sd_put (the log record gathered and stored in the SD ring, block opened and closed there)
+    # against sdlog.sd_put_plain: two logs fed the same records, drained the same way (a ring
+    # left full now and then, so the 0 return is taken too), each falling back to append()
     from firmware import hw as HW
     from firmware.control import loop as L
+    from firmware.drivers import sdlog as SDL
+    from hil_bench.stand_ins.chips.ramdisk import RamBlockDev
     meas = array("i", [0] * L.N_MEAS)
     outv = array("i", [0] * L.N_OUT)
-    ra = array("i", [0] * 26)
-    rb = array("i", [0] * 26)
+    src = (meas, outv, HW._LOG_MAP)
+    recs = [array("i", [0] * SDL.N_FIELDS), array("i", [0] * SDL.N_FIELDS)]
+    devs = [RamBlockDev(64, fill=0), RamBlockDev(64, fill=0)]
+    logs = [SDL.SdLog(d, ring_blocks=4) for d in devs]
+    puts = (SDL.sd_put_plain, K.sd_put)
     bad = 0
-    for i in range(500):
+    for i in range(1200):
         for j in range(L.N_MEAS):
             seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
             meas[j] = (seed >> 2) - (1 << 26)
         for j in range(L.N_OUT):
             seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
             outv[j] = (seed >> 2) - (1 << 26)
-        HW.gather_log_plain(ra, meas, outv, HW._LOG_MAP)
-        K.gather_log(rb, meas, outv, HW._LOG_MAP)
-        if list(ra) != list(rb):
+        rets = []
+        for k in (0, 1):
+            r = recs[k]
+            r[SDL.I_TICK] = i
+            r[SDL.I_TICK_US] = (seed >> 9) - 20000
+            r[SDL.I_FAULTS] = seed
+            got = puts[k](logs[k].ring, logs[k]._t, r, src)
+            rets.append(got if got else -logs[k].append(r))
+            if (seed >> 5) % 7 < 3:
+                logs[k].background()
+        if rets[0] != rets[1] or list(recs[0]) != list(recs[1]):
             bad += 1
-    out["gather_log"] = [500, bad]
+    for k in (0, 1):
+        logs[k].close()
+    if devs[0].data != devs[1].data or list(logs[0]._t) != list(logs[1]._t):
+        bad += 1
+    out["sd_put"] = [1200, bad]
     try:
         from tests.firmware import sup_cases
     except ImportError:
@@ -1360,6 +1478,8 @@ def main(argv):
         costs = stub_costs()
         out["stub_costs_ns"] = costs
         out["residue"] = residue(costs)
+    elif mode == "logparts":
+        out["log_parts_ns"] = log_parts()
     elif mode == "clock":
         out["clock"] = clock_check()
     elif mode == "calib":

@@ -614,30 +614,6 @@ def test_dmp_quat_viper_equals_plain():
     assert (IMU.dmp_quat is K.dmp_quat) == HAVE_VIPER
 
 
-def test_gather_log_viper_equals_plain_and_the_two_maps():
-    # the merged log map (hw._LOG_MAP) writes what the two gathers of the meas / out maps write
-    from firmware import hw as HW
-    from firmware.control import loop as L
-
-    rng = _Lcg(5)
-    for trial in range(50):
-        meas = array("i", [rng.i32() >> (trial & 7) for _ in range(L.N_MEAS)])
-        out = array("i", [rng.i32() >> (trial & 7) for _ in range(L.N_OUT)])
-        ref = array("i", [trial] * SD.N_FIELDS)
-        for src, pairs, n in ((meas, HW._LOG_FROM_MEAS, HW.N_LOG_FROM_MEAS),
-                              (out, HW._LOG_FROM_OUT, HW.N_LOG_FROM_OUT)):
-            assert len(pairs) == 2 * n
-            for i in range(n):                   # each map read on its own
-                ref[pairs[2 * i]] = src[pairs[2 * i + 1]]
-        a = array("i", [trial] * SD.N_FIELDS)
-        HW.gather_log_plain(a, meas, out, HW._LOG_MAP)
-        assert list(a) == list(ref)
-        if K.gather_log is not None:
-            b = array("i", [trial] * SD.N_FIELDS)
-            K.gather_log(b, meas, out, HW._LOG_MAP)
-            assert list(b) == list(ref)
-
-
 def test_supervisor_check_tables():
     # the kernels' constant table and the per-state bits against the named thresholds / tables
     # (MicroPython drops underscore consts from a module: those are checked where they exist)
@@ -689,3 +665,107 @@ def test_supervisor_checks_viper_equals_plain():
         assert bad == 0, (seed, bad)
         union |= seen
     assert union == 0x7FFF, hex(union)   # the inputs reached every trip condition of the checks
+
+
+# ---- i13log: sd_put, the log record's gather + SD ring store (docs/performance.md 10.11) ----
+def _log_src(rng, scale):
+    from firmware.control import loop as L
+
+    meas = array("i", [rng.i32() >> scale for _ in range(L.N_MEAS)])
+    out = array("i", [rng.i32() >> scale for _ in range(L.N_OUT)])
+    return meas, out
+
+
+def test_sd_put_gathers_what_the_two_maps_write():
+    # the merged log map (hw._LOG_MAP) writes what the meas / out maps read on their own write,
+    # in sd_put (viper and plain twin, nothing stored while _T_GO is 0) and hw.gather_log_plain
+    from firmware import hw as HW
+
+    rng = _Lcg(5)
+    ring = bytearray(2 * S_BLOCK)
+    for trial in range(50):
+        meas, out = _log_src(rng, trial & 7)
+        ref = array("i", [trial] * SD.N_FIELDS)
+        for src, pairs, n in ((meas, HW._LOG_FROM_MEAS, HW.N_LOG_FROM_MEAS),
+                              (out, HW._LOG_FROM_OUT, HW.N_LOG_FROM_OUT)):
+            assert len(pairs) == 2 * n
+            for i in range(n):                   # each map read on its own
+                ref[pairs[2 * i]] = src[pairs[2 * i + 1]]
+        a = array("i", [trial] * SD.N_FIELDS)
+        HW.gather_log_plain(a, meas, out, HW._LOG_MAP)
+        assert list(a) == list(ref)
+        for put in (SD.sd_put_plain, K.sd_put):
+            if put is None:
+                continue
+            t = array("i", [0] * 10)            # _T_GO 0: gather only
+            b = array("i", [trial] * SD.N_FIELDS)
+            assert put(ring, t, b, (meas, out, HW._LOG_MAP)) == 0
+            assert list(b) == list(ref) and list(t) == [0] * 10
+    assert not any(ring)
+    assert (SD.sd_put is K.sd_put) == HAVE_VIPER and (K.sd_put is not None) == HAVE_VIPER
+
+
+S_BLOCK = 512
+
+
+def test_sd_put_viper_equals_plain_and_append():
+    # Three SD logs fed the same records under the same schedule: A through SdLog.append alone
+    # (the gather done by hw.gather_log_plain), B through sd_put_plain and C through the viper
+    # sd_put, each falling back to append where it returns 0 (as DriverHw.log does).  The
+    # schedule drains the ring at random (so it overflows), flushes, fails writes, runs the
+    # region to its end (F_FULL), and closes: cards, counters and state words must agree.
+    from firmware import hw as HW
+    from hil_bench.stand_ins.chips.ramdisk import RamBlockDev
+
+    puts = [None, SD.sd_put_plain]
+    if K.sd_put is not None:
+        puts.append(K.sd_put)
+    for seed in (11, 12, 13):
+        rng = _Lcg(seed)
+        devs = [RamBlockDev(180) for _ in puts]
+        logs = [SD.SdLog(d, ring_blocks=4 + seed % 3, max_writes=1 + seed % 2) for d in devs]
+        recs = [array("i", [0] * SD.N_FIELDS) for _ in puts]
+        kinds = [0, 0, 0]
+        for step in range(1500):
+            meas, out = _log_src(rng, step & 7)
+            w = rng.u16()
+            rets = []
+            for k in range(len(puts)):
+                r = recs[k]
+                r[SD.I_TICK] = step
+                r[SD.I_TICK_US] = (w * 7) - 20000 if step % 5 == 0 else w
+                r[SD.I_FAULTS] = w << 13
+                r[SD.I_PARAM_SEQ] = w * 3
+                src = (meas, out, HW._LOG_MAP)
+                if puts[k] is None:
+                    HW.gather_log_plain(r, meas, out, HW._LOG_MAP)
+                    rets.append(logs[k].append(r))
+                else:
+                    got = puts[k](logs[k].ring, logs[k]._t, r, src)
+                    kinds[got] += 1
+                    rets.append(1 if got else logs[k].append(r))
+            assert rets == [rets[0]] * len(rets), (seed, step, rets)
+            x = w & 31
+            for k in range(len(puts)):
+                if x < 14:
+                    logs[k].background()
+                elif x == 14:
+                    logs[k].flush()
+                elif x == 15:
+                    devs[k].write_budget = 100     # the next write fails part way, and the
+                elif x == 16:                      # ones after it until the card is back
+                    devs[k].write_budget = -1
+            if step % 97 == 0:
+                for k in range(len(puts)):
+                    assert list(logs[k]._t) == list(logs[0]._t), (seed, step, k)
+        for k in range(len(puts)):
+            logs[k].close()
+            assert bytes(devs[k].data) == bytes(devs[0].data), (seed, k)
+            for name in ("lost", "flags", "seq", "stopped", "write_errors", "next_block"):
+                assert getattr(logs[k], name) == getattr(logs[0], name), (seed, k, name)
+            assert logs[k].accepted() == logs[0].accepted() and list(logs[k]._t) == list(logs[0]._t)
+            assert logs[k].pending() == logs[0].pending()
+        assert logs[0].lost > 0 and logs[0].flags & SD.F_FULL and logs[0].accepted() > 200
+        assert logs[0].flags & SD.F_OVERFLOW and logs[0].flags & SD.F_WRITE_ERROR
+        assert kinds[1] > 100 and kinds[2] > 10 and kinds[0] > 10, kinds   # each path taken
+# ---- end i13log ------------------------------------------------------------------------------

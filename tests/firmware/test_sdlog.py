@@ -119,7 +119,7 @@ def test_every_record_reaches_the_card_in_order():
         if i % 3 == 0:
             log.background()
     assert log.close() == 0
-    assert log.lost == 0 and log.records == 100
+    assert log.lost == 0 and log.accepted() == 100
     good, bad = _blocks(dev, 4, 40)
     assert bad == []
     assert _ticks(good) == list(range(100))
