@@ -566,7 +566,31 @@ def log_parts():
         out["gather_log_kernel"] = _batch_ns(gl, nothing, 6, (rec, meas, outv, mp))
     put = getattr(hw, "_sd_put", None)
     if put is not None:
-        out["sd_put"] = _batch_ns(put, drain, 6, (sd.ring, sd._t, rec, (meas, outv, mp)))
+        src = (meas, outv, mp)
+        out["sd_put"] = _batch_ns(put, drain, 6, (sd.ring, sd._t, rec, src))
+        # the call and the gather alone: a state array whose _T_GO (word 3) is 0
+        t0 = array("i", [0] * len(sd._t))
+        out["sd_put_gather_only"] = _batch_ns(put, nothing, 6, (sd.ring, t0, rec, src))
+
+    class _O:
+        def __init__(self):
+            self.a = 1
+
+    def fields10(o):
+        # ten record fields filled from instance attributes, as DriverHw.log fills its own
+        r = rec
+        r[0] = o.a
+        r[1] = o.a
+        r[2] = o.a
+        r[3] = o.a
+        r[4] = o.a
+        r[5] = o.a
+        r[6] = o.a
+        r[7] = o.a
+        r[8] = o.a
+        r[9] = o.a
+
+    out["python_call_10_fields"] = _batch_ns(fields10, nothing, 6, (_O(),))
     buf = bytearray(512)
     pr = K.pack_record
     if pr is not None:
