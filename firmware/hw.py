@@ -43,9 +43,9 @@ TRIP_MASK = const(0x41EFAF)      # the bits that can lead to a trip (docs/safety
 _ENC_BAD = const(0x1308)     # F_STALE | F_DIAG_OCF | F_DIAG_COF | F_NO_DIAG
 _ENC_EVENT = const(0x0017)   # F_PARITY | F_ERROR_FLAG | F_LINE | F_FROZEN
 _IMU_EVENT = const(0x00F0)   # F_OVERFLOW | F_CORRUPT | F_MISALIGNED | F_RESETTING
-_DRV_LINK = const(0x0404)    # per leg: F_HEARTBEAT_LOST | F_DRIVE_RESET
-_DRV_FAULT = const(0x0210)   # per leg: F_EMCY | F_DRIVE_FAULT
-_CAN_WARN = const(0x2000A)   # F_SEND_FAIL | F_TPDO_MISSING | F_RX_BACKLOG
+_DRV_LINK = const(0x0404)    # per leg: CAN.SUM_LINK (the drive's own summary masks)
+_DRV_FAULT = const(0x0210)   # per leg: CAN.SUM_FAULT
+_CAN_WARN = const(0x2000A)   # CAN.SUM_WARN
 _STP_DRV = const(0x0507)     # F_RESET | F_DRIVER_ERROR | F_OT | F_NO_RESPONSE | F_INIT_FAILED
 _SD_BAD = const(0x000F)      # F_WRITE_ERROR | F_FULL | F_READ_ERROR | F_OVERFLOW
 
@@ -77,6 +77,12 @@ _BAT_F_LINK_BAD = const(9)
 _CAN_F_BUS_OFF = const(1)
 _CAN_PS_OPERATION_ENABLED = const(4)
 _CAN_STALE_MS = const(5)
+_CAN_S_AGE = const(12)
+_CAN_S_LF = const(16)
+_CAN_S_POS = const(8)
+_CAN_S_PS = const(2)
+_CAN_S_TQ = const(4)
+_CAN_S_VEL = const(10)
 _FB_CUE_FAULT = const(8)
 _FB_CUE_STATE_ACTIVE = const(3)
 _FB_CUE_STATE_STATIC = const(4)
@@ -191,6 +197,41 @@ _LOG_MAP = _LOG_FROM_MEAS + bytes([_LOG_FROM_OUT[i] | (0x80 if i & 1 else 0)
                                    for i in range(len(_LOG_FROM_OUT))]) + b"\xff"
 
 
+# Summary bits held between their slots (each group's verdict from its last slot), words of
+# DriverHw._hs: drive_fold ORs them into the tick's flags together with the drives' bits.
+HS_IMU = const(0)            # SF_IMU | SF_IMU_EVENT from the last IMU slot
+HS_SLOW = const(1)           # SF_LOG | SF_PILOT | SF_BATT_* from the last slow slot
+HS_WORDS = const(2)
+
+
+def drive_fold_plain(meas, st, hs, dflags):
+    """The plain twin of kernels.drive_fold, the tick's every-tick glue in one call: the drive
+    feedback (CanMaster._st: velocity, position, torque of both drives) into meas[], and the
+    summary bits: the held words hs[HS_*], bus-off and the CAN warnings from the master's
+    flags `dflags`, and per drive link (CAN.SUM_LINK leg flags, a power state other than
+    Operation enabled, a statusword older than STALE_MS) and fault (CAN.SUM_FAULT).  Returns
+    the summary bits."""
+    meas[_L_M_HIP_VEL_L] = st[_CAN_S_VEL]
+    meas[_L_M_HIP_VEL_R] = st[_CAN_S_VEL + 1]
+    meas[_L_M_DRV_POS_L] = st[_CAN_S_POS]
+    meas[_L_M_DRV_POS_R] = st[_CAN_S_POS + 1]
+    meas[_L_M_DRV_TQ_L] = st[_CAN_S_TQ]
+    meas[_L_M_DRV_TQ_R] = st[_CAN_S_TQ + 1]
+    f = hs[HS_IMU] | hs[HS_SLOW]
+    if dflags & _CAN_F_BUS_OFF:
+        f |= _SV_SF_BUS_OFF
+    if dflags & _CAN_WARN:
+        f |= _SV_SF_CAN_WARN
+    for leg in range(2):
+        lf = st[_CAN_S_LF + leg]
+        if (lf & _DRV_LINK or st[_CAN_S_PS + leg] != _CAN_PS_OPERATION_ENABLED
+                or st[_CAN_S_AGE + leg] > _CAN_STALE_MS):
+            f |= _SV_SF_DRIVE_LINK_L << leg
+        if lf & _DRV_FAULT:
+            f |= _SV_SF_DRIVE_FAULT_L << leg
+    return f
+
+
 def _check_copies():
     for copy, orig in (
         (_BAT_F_ALARM, BAT.F_ALARM),
@@ -198,6 +239,15 @@ def _check_copies():
         (_CAN_F_BUS_OFF, CAN.F_BUS_OFF),
         (_CAN_PS_OPERATION_ENABLED, CAN.PS_OPERATION_ENABLED),
         (_CAN_STALE_MS, CAN.STALE_MS),
+        (_CAN_S_AGE, CAN.S_AGE),
+        (_CAN_S_LF, CAN.S_LF),
+        (_CAN_S_POS, CAN.S_POS),
+        (_CAN_S_PS, CAN.S_PS),
+        (_CAN_S_TQ, CAN.S_TQ),
+        (_CAN_S_VEL, CAN.S_VEL),
+        (_DRV_LINK, CAN.SUM_LINK),
+        (_DRV_FAULT, CAN.SUM_FAULT),
+        (_CAN_WARN, CAN.SUM_WARN),
         (_FB_CUE_FAULT, FB.CUE_FAULT),
         (_FB_CUE_STATE_ACTIVE, FB.CUE_STATE_ACTIVE),
         (_FB_CUE_STATE_STATIC, FB.CUE_STATE_STATIC),
@@ -299,10 +349,10 @@ class DriverHw:
         self.rec = array("i", [0] * SD.N_FIELDS)
         self._knee_cmd = -1            # unknown: the first actuate() commands both knees
         self._slot = SLOT_FRAME - 1    # slot of the last tick (SLOTS); the first tick is 0
-        self._imu_sf = _SV_SF_IMU      # summary bits held between their slots (read())
+        self._hs = array("i", [0] * HS_WORDS)   # summary bits held between their slots
+        self._hs[HS_IMU] = _SV_SF_IMU
         self._kenc_sf = 0
         self._kenc_ev = 0
-        self._slow_sf = 0
         imu.poll_ms = _HALF_FRAME      # the IMU is polled every 5 ms: its ages count ms
         for i in range(4):
             # DIAG frames (every DIAG_PERIOD reads) spread over different ticks
@@ -333,6 +383,8 @@ class DriverHw:
         self._link_tick = link.tick if link is not None else None
         self._bat_tick = battery.tick if battery is not None else None
         self._gather_log = _K.gather_log or gather_log_plain
+        self._drive_fold = _K.drive_fold or drive_fold_plain
+        self._drv_st = drives._st      # the CAN master's state array (never replaced)
 
     def attach(self, loop):
         self.loop = loop
@@ -387,7 +439,7 @@ class DriverHw:
                 f = _SV_SF_IMU
             if imf & _IMU_EVENT:
                 f |= _SV_SF_IMU_EVENT
-            self._imu_sf = f
+            self._hs[HS_IMU] = f
         elif half == SLOT_KNEE_ENC_L or half == SLOT_KNEE_ENC_R:
             leg = half - SLOT_KNEE_ENC_L
             e = enc[KNEE_L + leg]
@@ -426,37 +478,14 @@ class DriverHw:
             else:
                 meas[_L_M_BATTERY_PCT] = 100
                 meas[_L_M_BATT_TEMP] = 250
-            self._slow_sf = f
+            self._hs[HS_SLOW] = f
         # (SLOT_CLUTCH_L / _R: below, with the clutches that move)
         if ev or self._kenc_ev:
             flags |= _SV_SF_ENC_EVENT
-        flags |= self._imu_sf | self._kenc_sf | self._slow_sf
-        # --- every tick: drive feedback (the CAN master drained it in the last actuate) -----
-        d = self.drives
-        a = d.vel
-        meas[_L_M_HIP_VEL_L] = a[0]
-        meas[_L_M_HIP_VEL_R] = a[1]
-        a = d.pos_mdeg
-        meas[_L_M_DRV_POS_L] = a[0]
-        meas[_L_M_DRV_POS_R] = a[1]
-        a = d.torque
-        meas[_L_M_DRV_TQ_L] = a[0]
-        meas[_L_M_DRV_TQ_R] = a[1]
-        df = d.flags
-        if df & _CAN_F_BUS_OFF:
-            flags |= _SV_SF_BUS_OFF
-        if df & _CAN_WARN:
-            flags |= _SV_SF_CAN_WARN
-        lfa = d.leg_flags
-        psa = d.pstate
-        aga = d.age_ms
-        for leg in range(2):
-            lf = lfa[leg]
-            if (lf & _DRV_LINK or psa[leg] != _CAN_PS_OPERATION_ENABLED
-                    or aga[leg] > _CAN_STALE_MS):
-                flags |= _SV_SF_DRIVE_LINK_L << leg
-            if lf & _DRV_FAULT:
-                flags |= _SV_SF_DRIVE_FAULT_L << leg
+        flags |= self._kenc_sf
+        # --- every tick: drive feedback (the CAN master drained it in the last actuate) and
+        # the held summary bits, one kernel call (drive_fold) ---------------------------------
+        flags |= self._drive_fold(meas, self._drv_st, self._hs, self.drives.flags)
         # --- knee clutches: every tick while one moves (its lock state machine counts move
         # time in polls), at rest once per frame in its own slot; the lock state every tick ---
         # (the two legs written out: no loop, the per-leg bits folded into constants)
@@ -465,8 +494,7 @@ class DriverHw:
         k = knees[0]
         st = k.lock_state
         if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == SLOT_CLUTCH_L:
-            k.poll()
-            st = k.lock_state
+            st = k.poll()           # (poll() returns the new lock state)
         if st == _STP_LOCKED:
             locked = 1
         elif st == _STP_LOCK_FAULT:
@@ -479,8 +507,7 @@ class DriverHw:
         k = knees[1]
         st = k.lock_state
         if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == SLOT_CLUTCH_R:
-            k.poll()
-            st = k.lock_state
+            st = k.poll()           # (poll() returns the new lock state)
         if st == _STP_LOCKED:
             locked |= 2
         elif st == _STP_LOCK_FAULT:

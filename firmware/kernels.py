@@ -935,6 +935,36 @@ def sup_post(out: ptr32, s: ptr32, k: ptr32, ctl: int) -> int:
         live |= 0x0100                              # T_KNEE_GUARD
     s[16] = live
     return live
+
+# ---- i13glue: DriverHw.read glue (docs/performance.md 10.10) ------------------------------
+@micropython.viper
+def drive_fold(meas: ptr32, st: ptr32, hs: ptr32, dflags: int) -> int:
+    # firmware/hw.py drive_fold_plain step for step: the drive feedback from CanMaster._st
+    # (S_VEL 10, S_POS 8, S_TQ 4; two words each) into meas[] (M_HIP_VEL_L 5, M_DRV_POS_L 7,
+    # M_DRV_TQ_L 9; bit copies, sign does not matter), the held summary words hs[0..1] and the
+    # drives' summary bits.  The words tested (leg flags, power state 0..8, TPDO age saturated
+    # at 2**30 - 1) are >= 0, so ptr32's zero- or sign-extension gives the same value.
+    meas[5] = st[10]
+    meas[6] = st[11]
+    meas[7] = st[8]
+    meas[8] = st[9]
+    meas[9] = st[4]
+    meas[10] = st[5]
+    f = hs[0] | hs[1]
+    if dflags & 0x0001:                  # CAN F_BUS_OFF
+        f |= 0x0800                      # SF_BUS_OFF
+    if dflags & 0x2000A:                 # CAN.SUM_WARN
+        f |= 0x1000                      # SF_CAN_WARN
+    leg = 0
+    while leg < 2:
+        lf = st[16 + leg]                # S_LF
+        if (lf & 0x0404) != 0 or st[2 + leg] != 4 or st[12 + leg] > 5:   # SUM_LINK, S_PS, S_AGE
+            f |= 0x0080 << leg           # SF_DRIVE_LINK_L / _R
+        if (lf & 0x0210) != 0:           # CAN.SUM_FAULT
+            f |= 0x0200 << leg           # SF_DRIVE_FAULT_L / _R
+        leg += 1
+    return f
+# ---- end i13glue -----------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -951,6 +981,7 @@ pack_record = None
 atan2_mdeg = None
 sup_pre = None
 sup_post = None
+drive_fold = None
 
 if HAVE_VIPER:
     try:
@@ -979,4 +1010,5 @@ if HAVE_VIPER:
     atan2_mdeg = _ns["atan2_mdeg"]
     sup_pre = _ns["sup_pre"]
     sup_post = _ns["sup_post"]
+    drive_fold = _ns["drive_fold"]
     _ns = None

@@ -105,6 +105,14 @@ F_MODE_MISMATCH = const(0x10000)    # bring-up: 6061h read back != CST
 F_RX_BACKLOG = const(0x20000)       # live: more frames waiting than one tick drains
 
 _EMCY_BITS = const(0x01F0)
+# The drives' summary, as the tick's hardware layer folds it into the supervisor's SF_* bits
+# (firmware/hw.py drive_fold): a drive's link is bad on SUM_LINK leg flags (or on a power state
+# other than Operation enabled, or a statusword older than STALE_MS), it is in fault on
+# SUM_FAULT leg flags; SUM_WARN are the master's warning bits.  hw.py keeps const copies of
+# these (checked at its import): the masks are this driver's, the fold is one kernel call.
+SUM_LINK = const(0x0404)     # F_HEARTBEAT_LOST | F_DRIVE_RESET
+SUM_FAULT = const(0x0210)    # F_EMCY | F_DRIVE_FAULT
+SUM_WARN = const(0x2000A)    # F_SEND_FAIL | F_TPDO_MISSING | F_RX_BACKLOG
 
 # bring-up phases (.phase)
 PH_IDLE = const(0)

@@ -22,6 +22,8 @@
 #               (the emulated boards' bit-for-bit check; test_kernels.py does it under pytest).
 #   residue     the cost model's error per driver call (IMU poll, resting clutch poll, encoder
 #               read): the model's firmware share against the same calls on a null bus.
+#   glue        DriverHw.read()'s own cost per call, its child calls swapped for native no-ops
+#               (no profile wrappers or proxies): the figure of docs/performance.md 10.10.
 #   clock       consecutive ticks_us() reads: steps back and jumps (the qemu port's SysTick race).
 #
 # A last argument "plain" runs with the viper kernels switched off (firmware/kernels.py): the
@@ -829,67 +831,6 @@ def _wrap(acc, k, fn):
     return t.w0, t.w1, t.w2, t.w4, t.w5, t.w7, t.w3
 
 
-class _Proxy:
-    """Times read()/poll() of a driver; everything else passes through."""
-
-    def __init__(self, drv, acc, k):
-        self._d = drv
-        self._acc = acc
-        self._k = k
-
-    def read(self):
-        t0 = ticks_us()
-        r = self._d.read()
-        self._acc.us[self._k] += ticks_diff(ticks_us(), t0)
-        self._acc.calls[self._k] += 1
-        return r
-
-    def poll(self):
-        t0 = ticks_us()
-        r = self._d.poll()
-        self._acc.us[self._k] += ticks_diff(ticks_us(), t0)
-        self._acc.calls[self._k] += 1
-        return r
-
-    # everything else DriverHw touches in the tick, without allocating (no __getattr__)
-    def angle_mdeg(self):
-        return self._d.angle_mdeg()
-
-    def lock(self):
-        return self._d.lock()
-
-    def unlock(self):
-        return self._d.unlock()
-
-    @property
-    def flags(self):
-        return self._d.flags
-
-    @property
-    def lock_state(self):
-        return self._d.lock_state
-
-    @property
-    def mdeg(self):
-        return self._d.mdeg
-
-
-class _CueProxy:
-    def __init__(self, cue, tick_wrapped):
-        self._cue = cue
-        self.tick = tick_wrapped
-
-    def cue(self, code):
-        return self._cue.cue(code)
-
-    def stop(self):
-        return self._cue.stop()
-
-    @property
-    def current(self):
-        return self._cue.current
-
-
 STAGES = ("events", "sensors", "sensors.link_tick", "sensors.encoders", "sensors.imu",
           "sensors.knees", "fsm", "spline", "controller", "actuators", "actuators.can_drives",
           "actuators.cue", "log", "log.sdlog", "supervisor.pre", "supervisor.post", "knee_gate")
@@ -919,10 +860,17 @@ def profile(costs):
     hw._imu_poll = _wrap(acc, ix["sensors.imu"], hw._imu_poll)[0]
     hw._drive_tick = _wrap(acc, ix["actuators.can_drives"], hw._drive_tick)[2]
     hw._sd_append = _wrap(acc, ix["log.sdlog"], hw._sd_append)[1]
-    hw.enc = [_Proxy(e, acc, ix["sensors.encoders"]) for e in hw.enc]
-    hw.knees = [_Proxy(k, acc, ix["sensors.knees"]) for k in hw.knees]
+    # The drivers' read() / poll() / tick() are wrapped in place: an instance attribute
+    # shadows the method, so DriverHw reads every other attribute (mdeg, flags, lock_state,
+    # current) from the driver itself.  (A proxy object with properties for those, as before
+    # 10.10, put one Python call per attribute read into DriverHw's own stages: ~17 k of the
+    # `sensors` stage's self time was the proxies'.)
+    for e in hw.enc:
+        e.read = _wrap(acc, ix["sensors.encoders"], e.read)[0]
+    for k in hw.knees:
+        k.poll = _wrap(acc, ix["sensors.knees"], k.poll)[0]
     if hw.cue is not None:
-        hw.cue = _CueProxy(hw.cue, _wrap(acc, ix["actuators.cue"], hw.cue.tick)[0])
+        hw.cue.tick = _wrap(acc, ix["actuators.cue"], hw.cue.tick)[0]
     # wrapper overhead: the same wrapper around an empty function
     e_acc = _Acc(("e",))
     ew = _wrap(e_acc, 0, _empty)[0]
@@ -1015,6 +963,52 @@ def profile(costs):
 
 def _empty():
     return None
+
+
+# ------------------------------------------------------------------ DriverHw.read's own cost
+def glue(warm=3000, m=500):
+    """DriverHw.read()'s own work (the glue: copy-out, flag folding, meas[] stores), without
+    its children and without the profile's wrappers and proxies: the short session run for
+    `warm` ticks (standing: drives enabled, clutches locked), then every child call of read()
+    swapped for a native no-op (gc.isenabled, {}.get: a call, no work, no allocation) and
+    read() called 10 * m
+    times in a row (m frames of the slot schedule, heap locked), minus the same loop without
+    the call.  ns per call (the call of read() itself included)."""
+    s = StubSession(session=SHORT_SESSION)
+    loop = s.loop
+    hw = s.hw
+    n = 0
+    while n < warm and not s.pilot.done:
+        s.step()
+        n += 1
+    c0 = gc.isenabled
+    c1 = {}.get
+    for e in hw.enc:
+        e.read = c0                  # an instance attribute shadows the method
+    for k in hw.knees:
+        k.poll = c0
+    hw._imu_poll = c0
+    if hw._link_tick is not None:
+        hw._link_tick = c0
+    if hw._bat_tick is not None:
+        hw._bat_tick = c1
+    meas = loop.meas
+    rd = hw.read
+    calls = 10 * m
+    _lock()
+    t0 = ticks_us()
+    for _ in range(calls):
+        rd(meas)
+    t1 = ticks_us()
+    for _ in range(calls):
+        pass
+    t2 = ticks_us()
+    _unlock()
+    loop_ns = ticks_diff(t2, t1) * 1000 // calls
+    return {"warm_ticks": n, "calls": calls, "state": loop.fsm.state,
+            "knee_lock_states": [k.lock_state for k in hw.knees],
+            "read_ns_per_call": ticks_diff(t1, t0) * 1000 // calls - loop_ns,
+            "empty_loop_ns": loop_ns}
 
 
 # ------------------------------------------------------------------ background, heap
@@ -1326,6 +1320,13 @@ def kernels_equal():
         import sup_cases
     n, bad, seen = sup_cases.compare(3000, 1, K.sup_pre, K.sup_post)
     out["sup_pre_post"] = [n, bad]
+    if K.drive_fold is not None:
+        try:
+            from tests.firmware import glue_cases
+        except ImportError:
+            import glue_cases
+        n, bad, bad_ref = glue_cases.compare(3000, 1, K.drive_fold)
+        out["drive_fold"] = [n, bad + bad_ref]
     return out
 
 
@@ -1360,6 +1361,8 @@ def main(argv):
         costs = stub_costs()
         out["stub_costs_ns"] = costs
         out["residue"] = residue(costs)
+    elif mode == "glue":
+        out["glue"] = glue()
     elif mode == "clock":
         out["clock"] = clock_check()
     elif mode == "calib":

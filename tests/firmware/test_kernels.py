@@ -689,3 +689,22 @@ def test_supervisor_checks_viper_equals_plain():
         assert bad == 0, (seed, bad)
         union |= seen
     assert union == 0x7FFF, hex(union)   # the inputs reached every trip condition of the checks
+
+
+def test_drive_fold_twin_against_the_views_and_viper_equals_plain():
+    # DriverHw.read's drive feedback copy-out and summary fold (docs/performance.md 10.10):
+    # random states with edge words, each summary mask bit alone, every power state, the ages
+    # around STALE_MS; the twin against the pre-10.10 code over the CanMaster's views, and the
+    # kernel against the twin (without viper: the twin against itself)
+    import glue_cases
+    from firmware import hw as HW
+    from firmware.drivers import can_drive as CAN
+
+    assert (K.drive_fold is not None) == HAVE_VIPER
+    assert CAN.SUM_LINK == CAN.F_HEARTBEAT_LOST | CAN.F_DRIVE_RESET
+    assert CAN.SUM_FAULT == CAN.F_EMCY | CAN.F_DRIVE_FAULT
+    assert CAN.SUM_WARN == CAN.F_SEND_FAIL | CAN.F_TPDO_MISSING | CAN.F_RX_BACKLOG
+    fold = K.drive_fold or HW.drive_fold_plain
+    for seed in (1, 2, 3):
+        n, bad, bad_ref = glue_cases.compare(2000, seed, fold)
+        assert bad == 0 and bad_ref == 0, (seed, bad, bad_ref)
