@@ -233,6 +233,10 @@ def drive_fold_plain(meas, st, hs, dflags):
 
 
 def _check_copies():
+    # read() tests "moving" as lock_state & 1: only LOCKING and UNLOCKING are odd
+    for v in (STP.UNLOCKED, STP.LOCKING, STP.LOCKED, STP.UNLOCKING, STP.LOCK_FAULT):
+        if (v & 1) != (v == STP.LOCKING or v == STP.UNLOCKING):
+            raise ImportError("hw: the stepper's lock states changed parity")
     for copy, orig in (
         (_BAT_F_ALARM, BAT.F_ALARM),
         (_BAT_F_LINK_BAD, BAT.F_LINK_BAD),
@@ -411,7 +415,8 @@ class DriverHw:
         self._slot = slot
         half = slot - _HALF_FRAME if slot >= _HALF_FRAME else slot    # the 200 Hz slots
         flags = self._bg_flags
-        self._bg_flags = 0
+        if flags:
+            self._bg_flags = 0     # (the tick preempts background(), never the other way)
         enc = self.enc
         # --- every tick: the hip loop's inputs --------------------------------------------
         e = enc[HIP_L]
@@ -488,35 +493,39 @@ class DriverHw:
         flags |= self._drive_fold(meas, self._drv_st, self._hs, self.drives.flags)
         # --- knee clutches: every tick while one moves (its lock state machine counts move
         # time in polls), at rest once per frame in its own slot; the lock state every tick ---
-        # (the two legs written out: no loop, the per-leg bits folded into constants)
+        # (the two legs written out: no loop, the per-leg bits folded into constants; the
+        # moving states are the odd ones, LOCKING 1 and UNLOCKING 3 (_check_copies); poll()
+        # returns the new lock state; a clutch's flags are 0 unless something is wrong)
         knees = self.knees
         locked = 0
         k = knees[0]
         st = k.lock_state
-        if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == SLOT_CLUTCH_L:
-            st = k.poll()           # (poll() returns the new lock state)
+        if st & 1 or slot == SLOT_CLUTCH_L:
+            st = k.poll()
         if st == _STP_LOCKED:
             locked = 1
         elif st == _STP_LOCK_FAULT:
             flags |= _SV_SF_KNEE_LOCK_L
         kf = k.flags
-        if kf & _STP_DRV:
-            flags |= _SV_SF_KNEE_DRV_L
-        if kf & _STP_F_OTPW:
-            flags |= _SV_SF_KNEE_WARN
+        if kf:
+            if kf & _STP_DRV:
+                flags |= _SV_SF_KNEE_DRV_L
+            if kf & _STP_F_OTPW:
+                flags |= _SV_SF_KNEE_WARN
         k = knees[1]
         st = k.lock_state
-        if st == _STP_LOCKING or st == _STP_UNLOCKING or slot == SLOT_CLUTCH_R:
-            st = k.poll()           # (poll() returns the new lock state)
+        if st & 1 or slot == SLOT_CLUTCH_R:
+            st = k.poll()
         if st == _STP_LOCKED:
             locked |= 2
         elif st == _STP_LOCK_FAULT:
             flags |= _SV_SF_KNEE_LOCK_L << 1
         kf = k.flags
-        if kf & _STP_DRV:
-            flags |= _SV_SF_KNEE_DRV_L << 1
-        if kf & _STP_F_OTPW:
-            flags |= _SV_SF_KNEE_WARN
+        if kf:
+            if kf & _STP_DRV:
+                flags |= _SV_SF_KNEE_DRV_L << 1
+            if kf & _STP_F_OTPW:
+                flags |= _SV_SF_KNEE_WARN
         meas[_L_M_KNEE_LOCKED] = locked
         meas[_L_M_TICK_US] = self.deadline_tick_us
         self.sensor_flags = flags
