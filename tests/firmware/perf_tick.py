@@ -863,8 +863,8 @@ def profile(costs):
     # The drivers' read() / poll() / tick() are wrapped in place: an instance attribute
     # shadows the method, so DriverHw reads every other attribute (mdeg, flags, lock_state,
     # current) from the driver itself.  (A proxy object with properties for those, as before
-    # 10.10, put one Python call per attribute read into DriverHw's own stages: ~17 k of the
-    # `sensors` stage's self time was the proxies'.)
+    # 10.10, put one Python call per attribute read into DriverHw's own stages: ~10 k of the
+    # `sensors` stage's self time was the proxies', docs/performance.md 10.10.)
     for e in hw.enc:
         e.read = _wrap(acc, ix["sensors.encoders"], e.read)[0]
     for k in hw.knees:
