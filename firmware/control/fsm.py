@@ -59,6 +59,12 @@ FAULT_KNEE_TIMEOUT = const(2)   # a knee the next state loads never confirmed lo
 KNEE_LOCK_TIMEOUT_MS = const(500)
 
 _T_MAX = const(0x20000000)   # t_ms saturates here (6.2 days): stays a small int on 32-bit ports
+
+# Step ends wait for the feet (issue 14, docs/fsm.md "Foot evidence at the step ends"): the loop
+# sets .foot_up (bit leg: that foot is in the air, from the knee gate's kinematics) when the end
+# of a double or single stance is due.
+LIFT_WAIT_MS = const(200)     # double stance -> single stance: the back foot must have lifted
+CONTACT_WAIT_MS = const(150)  # single stance -> double stance: the swing foot should be down
 _NO_STATE = const(255)
 
 # Per-state tables, one byte per state (bytes index to an int: no allocation).
@@ -120,6 +126,12 @@ class GaitFSM:
         self.knee_locked = 0          # bit leg = clutch reports locked (set_knee_feedback)
         self.knee_cmd = bytearray(2)  # per leg: 1 = lock, 0 = unlock
         self.knee_overrides = 0       # ticks the plan asked to unlock a must-lock knee (plan bug)
+        # foot evidence for the step ends (LIFT_WAIT_MS): used once the loop sets foot_evidence
+        # (a bare FSM, as in the FSM's own tests, keeps the plan's timing)
+        self.foot_evidence = 0
+        self.foot_up = 0
+        self.lift_timeouts = 0        # double stances that ended in static split stance: no lift
+        self.contact_timeouts = 0     # single stances that ended with the swing foot still up
         self.fault_reason = FAULT_NONE
         self.fault_from = SEATED      # state that was left for FAULT
         self._fault_in = 0            # fault input of the last step()
@@ -313,6 +325,22 @@ class GaitFSM:
                     sw = 1 - sw
                     if fwd_held and not self.stop_request:
                         nxt = SINGLE_STANCE
+                        # The back leg swings next: its knee unlocks at single stance entry,
+                        # so its foot must be off the ground (its leg unloaded) first.  Wait
+                        # for it, then rest in static split stance: both knees stay locked.
+                        if self.foot_evidence and not (self.foot_up >> sw) & 1:
+                            if t - dur < LIFT_WAIT_MS:
+                                self._knees()
+                                return
+                            nxt = STATIC_SPLIT_STANCE
+                            self.lift_timeouts += 1
+                elif s == SINGLE_STANCE and self.foot_evidence and (self.foot_up >> sw) & 1:
+                    # heel strike is due but the swing foot is still in the air: hold the
+                    # swing's end posture a little longer (the stance leg keeps the weight)
+                    if t - dur < CONTACT_WAIT_MS:
+                        self._knees()
+                        return
+                    self.contact_timeouts += 1
                 elif s == FIRST_STEP:
                     sw = 1 - sw
                 if self._guard_ok(nxt, sw):

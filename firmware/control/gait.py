@@ -305,7 +305,21 @@ def node_angles(values, kin=None):
     p1 = kin["p1"] - abs(ext)
     p4 = heel_strike_front(p1, kin["torso_deg"], kin["foot"], kin["shank"], kin["thigh"])
     p2 = p1 + (kin["p2"] - kin["p1"])
-    return p1, p2, _v(values, P.P_MAX_HIP_FLEXION_DEG), p4, _v(values, P.P_STANCE_START_DEG)
+    return p1, p2, _v(values, P.P_MAX_HIP_FLEXION_DEG), p4, stance_start(values, p1, p4)
+
+
+def stance_start(values, p1, p4):
+    """Point 5, the front hip at the end of double stance (docs/gait.md §13).  The front knee
+    stays locked through double stance (issue 14: the seed's loading-response unlock at heel
+    strike released a knee that was taking the weight), so the front leg is the stance leg from
+    heel strike on: its hip runs from point 4 toward point 1 for the whole step, starting at
+    rest (the swing's heel-strike rate) and reaching the constant rate s = (p1 - p4) /
+    (T - T_ds/2) at the end of double stance, where single stance continues on the same rate.
+    Point 5 is where that puts the hip: p4 + s * T_ds / 2.  (Table 4.2's stance_start_deg, the
+    flexed-knee posture of the seed's phase 1, no longer shapes the walk.)"""
+    t = _v(values, P.P_STEP_TIME_S)
+    half_ds = t * _v(values, P.P_DOUBLE_STANCE_PCT) / 200.0
+    return p4 + (p1 - p4) * half_ds / (t - half_ds)
 
 
 def build(values, plan):
@@ -322,7 +336,7 @@ def build(values, plan):
     # four-bar during phase 1.  Points 3 and 5 are the therapist's angles.
     p1, p2, p3, p4, p5 = node_angles(values, kin)
     for name, a in (("point 1", p1), ("point 2", p2), ("point 4", p4), ("point 5", p5),
-                    ("kinematic point 2", kin["p2"]), ("kinematic point 5", kin["p5"])):
+                    ("kinematic point 2", kin["p2"])):
         if not (HIP_MIN_DEG < a < HIP_MAX_DEG):
             raise ValueError("%s = %.2f deg is outside the hip's hard stops" % (name, a))
     if not (p3 > p4 and p3 > p2):
@@ -350,13 +364,15 @@ def build(values, plan):
     # Slope of the back hip's double stance line p1 -> p2 (Sec. 4.6 Stance Trajectory: "The
     # velocity is simply the slope of the line"), mdeg/s.
     s_back = (A2 - A1) * 1000.0 / t_ds
+    # Rate of the front (stance) hip at the end of double stance, mdeg/s (stance_start()).
+    s_front = (A1 - A4) * 1000.0 / (T - t_ds / 2.0)
     av = spline.solve_angle_velocity
     cz = spline.cubic_zero_vel
     traj = []  # (state, role or -1 for both, pieces)
     # Walking states (Table 4.5), docs/gait.md "Walking cycle".
     traj.append((SINGLE_STANCE, 0, av([0, t_max, t_ss], [A2, A3, A4], [0.0, 0.0, 0.0])))
-    traj.append((SINGLE_STANCE, 1, av([0, t_ss], [A5, A1], [0.0, s_back])))
-    traj.append((DOUBLE_STANCE, 0, av([0, t_ds], [A4, A5], [0.0, 0.0])))
+    traj.append((SINGLE_STANCE, 1, av([0, t_ss], [A5, A1], [s_front, s_back])))
+    traj.append((DOUBLE_STANCE, 0, av([0, t_ds], [A4, A5], [0.0, s_front])))
     traj.append((DOUBLE_STANCE, 1, av([0, t_ds], [A1, A2], [s_back, 0.0])))
     # First step (Table 4.4: exaggerated swing / cubic stance), from the standing angle to the
     # static split stance posture.
@@ -442,9 +458,8 @@ def build(values, plan):
         k = s * 2
         plan.knee_unlock_ms[k] = at(0, unlock_lead)   # swing knee unlocked at the start
         plan.knee_lock_ms[k] = at(t_max, lock_lead)   # locked to flexion at peak hip flexion
-    k = DOUBLE_STANCE * 2
-    plan.knee_unlock_ms[k] = 0                        # front knee: "just after heel strike"
-    plan.knee_lock_ms[k] = at(t_ds, lock_lead)        # locked at the end of phase 1
+    # Double stance: both knees stay locked (issue 14, docs/gait.md §13; the seed unlocks the
+    # front knee "just after heel strike", which the bench measured as a release under load).
     for k in (SITTING_DOWN * 2, SITTING_DOWN * 2 + 1):
         plan.knee_default[k] = 0                      # "The knees are unlocked"
         plan.knee_unlock_ms[k] = 0

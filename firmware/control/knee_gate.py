@@ -183,6 +183,20 @@ class KneeGate:
             else:
                 self.share_pm[leg] = 500
 
+    def feet_up(self, meas, plan):
+        """Bit leg set: that foot is LIFT_MM or more above the other one (the FSM's evidence
+        at the step ends, fsm.LIFT_WAIT_MS).  Tick-safe; evaluates the kinematics."""
+        g = plan.gate_mm if plan is not None else None
+        if g is not None:
+            self.use(g)
+        self.evaluate(meas)
+        up = 0
+        if self.lift_mm[0] >= LIFT_MM:
+            up = 1
+        if self.lift_mm[1] >= LIFT_MM:
+            up |= 2
+        return up
+
     def unloaded(self, leg):
         """Positive evidence that the leg carries (almost) nothing."""
         return self.lift_mm[leg] >= LIFT_MM or self.share_pm[leg] <= SHARE_MAX_PM

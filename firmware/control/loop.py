@@ -140,6 +140,7 @@ class Loop:
         self.commit_states = 0       # bit s: static state s is a commit point for the staged set
         self.commits = 0
         self.fsm = F.GaitFSM(self.plans[0])
+        self.fsm.foot_evidence = 1       # the step ends wait for the feet (fsm.LIFT_WAIT_MS)
         self.ctl = Controller()
         self.sup = Supervisor()
         self.gate = KneeGate()           # knee unlocks wait for an unloaded leg (knee_gate.py)
@@ -347,6 +348,11 @@ class Loop:
 
         # 4. FSM step (button events, trajectory end, knee lock confirmation, faults)
         fsm.knee_locked = meas[M_KNEE_LOCKED] & 3   # (fsm.set_knee_feedback, written out)
+        s = fsm.state
+        if (s == F.DOUBLE_STANCE or s == F.SINGLE_STANCE) and \
+                fsm.t_ms + 1 >= fsm.plan.duration_ms[s]:
+            # the step's end is due: which feet are in the air (fsm.LIFT_WAIT_MS)
+            fsm.foot_up = self.gate.feet_up(meas, fsm.plan)
         self._fsm_step(fwd_edge, back_edge, fwd_held, fault)
         state = fsm.state
         if state == F.FAULT and fsm.changed:
