@@ -1,7 +1,7 @@
 """The whole walking cycle in the firmware's own parameters: optimise what the device will run.
 
 The decision variables are parameters of the device's table (firmware/params.py, Table 4.2
-ranges): max_hip_flexion_deg, stance_start_deg, max_hip_extension_deg, time_to_max_flexion_pct,
+ranges): max_hip_flexion_deg, max_hip_extension_deg, time_to_max_flexion_pct,
 torso_angle_deg, front_ankle_flexion_deg (double_stance_pct is kept, see DECISION).  The pilot (height, mass,
 segment lengths), the step time and the step length are given.  For a candidate set the device's
 own generator (firmware/control/gait.build) makes the hip splines of single stance and double
@@ -55,7 +55,8 @@ SWING_WINDOW = (0.25, 0.75)  # part of single stance where the toe must clear th
 # clutch's unlock and relock (docs/bench.md; the table default 20 % of 1.2 s is the shortest
 # that does), which this model has no clutch timing for.  A first proof run that let it drop to
 # 18 % gave loaded-knee unlocks on the bench (docs/optimal_gaits.md).
-DECISION = (P.P_MAX_HIP_FLEXION_DEG, P.P_STANCE_START_DEG, P.P_MAX_HIP_EXTENSION_DEG,
+# (stance_start_deg is not one: since issue 14 the firmware derives point 5, docs/gait.md §13)
+DECISION = (P.P_MAX_HIP_FLEXION_DEG, P.P_MAX_HIP_EXTENSION_DEG,
             P.P_TIME_TO_MAX_FLEXION_PCT, P.P_TORSO_ANGLE_DEG, P.P_FRONT_ANKLE_FLEXION_DEG)
 DEG = math.pi / 180.0
 # Who supplies the generalized force the motion needs: the two hip drives, the pilot's trunk

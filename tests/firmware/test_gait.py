@@ -193,7 +193,11 @@ def test_table_4_1_nodes_default_params():
     k = gait.kinematics(d)
     assert abs(a[0] - (k["p1"] * 1000 - d[P.P_MAX_HIP_EXTENSION_DEG])) <= 1
     assert a[2] == d[P.P_MAX_HIP_FLEXION_DEG]
-    assert a[4] == d[P.P_STANCE_START_DEG]
+    # point 5 is derived (docs/gait.md §13): the front hip after half a double stance of
+    # acceleration from rest to the constant stance rate (p1 - p4) / (T - T_ds / 2)
+    T = P.to_value(P.P_STEP_TIME_S, d[P.P_STEP_TIME_S])
+    half = T * P.to_value(P.P_DOUBLE_STANCE_PCT, d[P.P_DOUBLE_STANCE_PCT]) / 200.0
+    assert abs(a[4] - (a[3] + (a[0] - a[3]) * half / (T - half))) <= 2
     # the table defaults are the kinematic set for the default pilot: the chain closes
     assert abs(p.nodes[gait.NODE_HS_HEEL_UM]) < 50
     # extension beyond the kinematic angle (Table 4.2's printed range) keeps the heel-strike
@@ -210,7 +214,7 @@ def test_table_4_1_nodes_kinematic_params():
     v = _kinematic_values()
     p, a = _nodes_hit(v)
     k = gait.kinematics(v)
-    for got, want in zip(a, (k["p1"], k["p2"], None, k["p4"], k["p5"])):
+    for got, want in zip(a, (k["p1"], k["p2"], None, k["p4"], None)):
         if want is not None:
             assert abs(got - want * 1000) <= 1
     # the plan's heel strike posture puts the front heel on the ground
@@ -243,10 +247,15 @@ def test_walking_cycle_continuity():
         # end of step, forward held: double stance -> single stance, roles flip
         _cont(p, DOUBLE_STANCE, ST, t_ds, SINGLE_STANCE, SW, 0)
         _cont(p, DOUBLE_STANCE, SW, t_ds, SINGLE_STANCE, ST, 0)
-        # the flip happens at zero rate, so static split stance in between is continuous too
-        for s, r, t in ((DOUBLE_STANCE, SW, t_ds), (DOUBLE_STANCE, ST, t_ds),
-                        (SINGLE_STANCE, SW, 0), (SINGLE_STANCE, ST, 0)):
+        # the back hip flips at zero rate; the front (stance) hip keeps the stance rate through
+        # the flip (docs/gait.md §13), so resting in static split stance stops it from that
+        # rate and walking on from rest starts it on that rate (angles continuous)
+        for s, r, t in ((DOUBLE_STANCE, ST, t_ds), (SINGLE_STANCE, SW, 0)):
             assert abs(_at(p, s, r, t)[1]) <= 50
+        T = p.duration_ms[SINGLE_STANCE] + t_ds
+        s_front = (p.nodes[gait.NODE_A] - p.nodes[gait.NODE_A + 6]) * 1000.0 / (T - t_ds / 2.0)
+        for s, r, t in ((DOUBLE_STANCE, SW, t_ds), (SINGLE_STANCE, ST, 0)):
+            assert abs(_at(p, s, r, t)[1] - s_front) <= 100
         sss = STATIC_SPLIT_STANCE * 2
         assert abs(_at(p, DOUBLE_STANCE, ST, t_ds)[0] - p.setpoint[sss + SW]) <= TOL
         assert abs(_at(p, DOUBLE_STANCE, SW, t_ds)[0] - p.setpoint[sss + ST]) <= TOL
@@ -326,8 +335,9 @@ def test_knee_schedule():
         assert p.knee_unlock_ms[s * 2 + ST] == -1 and p.knee_lock_ms[s * 2 + ST] == -1
         assert p.knee_default[s * 2 + ST] == 1                       # stance knee locked
     k = DOUBLE_STANCE * 2
-    assert p.knee_unlock_ms[k + SW] == 0                             # front knee at heel strike
-    assert p.knee_lock_ms[k + SW] == max(0, t_ds - lead)             # locked by end of phase 1
+    # both knees stay locked through double stance (issue 14, docs/gait.md §13)
+    assert p.knee_unlock_ms[k + SW] == -1 and p.knee_default[k + SW] == 1
+    assert t_ds > 0 and lead > 0
     assert p.knee_unlock_ms[k + ST] == -1 and p.knee_default[k + ST] == 1
     for r in (SW, ST):
         assert p.knee_default[SITTING_DOWN * 2 + r] == 0

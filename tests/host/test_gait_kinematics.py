@@ -130,10 +130,12 @@ def test_continuous_walk_has_no_jumps(kw):
     # every 1 ms angle step is what the rate predicts (no position jump anywhere)
     pred = np.abs(rate[:, 1:] + rate[:, :-1]) / 2 / 1000.0
     assert np.all(np.abs(dang - pred) < 15 + 0.02 * pred), np.max(np.abs(dang - pred))
-    # at the boundaries the rate changes by no more than inside the states (velocity continuous)
+    # at the boundaries the rate changes by about as much as inside the states (velocity
+    # continuous: the 1 ms rate step is the acceleration, and the two quartics that meet there
+    # share the rate, not the acceleration; 25 % allowance)
     inside = np.max(np.delete(drate, [b - 1 for b in bounds[:-1]], axis=1))
     for b in bounds[:-1]:
-        assert np.all(drate[:, b - 1] <= max(inside, 200)), (b, drate[:, b - 1], inside)
+        assert np.all(drate[:, b - 1] <= max(1.25 * inside, 200)), (b, drate[:, b - 1], inside)
 
 
 def test_rate_is_the_derivative_of_the_angle():

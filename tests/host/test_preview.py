@@ -52,7 +52,9 @@ def test_velocity_continuous_through_active_states_and_walking_boundaries(run):
         # only as fast as a bounded acceleration allows (< 20 deg/s per ms = 20000 deg/s^2)
         for i in range(1, len(st) - 2):
             same = st[i] == st[i + 1] == st[i - 1]
-            walking_edge = st[i] in WALK and st[i + 1] in WALK
+            # (a walk that starts from or stops in static split stance starts / stops the
+            # front hip on its stance rate, docs/gait.md §13: not a walking edge)
+            walking_edge = st[i - 1] in WALK and st[i] in WALK and st[i + 1] in WALK
             if same or walking_edge:
                 assert dv[i - 1] < 20.0, (side, i, st[i - 1], st[i], st[i + 1], dv[i - 1])
 
