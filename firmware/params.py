@@ -147,8 +147,9 @@ TABLE = (
     (P_MAX_HIP_FLEXION_DEG, "max_hip_flexion_deg", "deg", 1000, 20000, 40000, 35000,
      "Swing hip peak flexion, the exaggerated mid-swing node (Table 4.1 point 3)"),
     (P_STANCE_START_DEG, "stance_start_deg", "deg", 1000, 0, 20000, 17816,
-     "Hip flexion at the start of the stance trajectory (Table 4.1 point 5); default = the Sec. 4.6 "
-     "kinematics with the 6 deg ankle allowance (17.82 deg; the seed's 14.29 omits it)"),
+     "Not used by the gait since issue 14 (point 5 is derived, docs/gait.md s.13); kept, "
+     "validated and stored so that files and the ICD do not change. Was: Table 4.1 point 5, the "
+     "Sec. 4.6 kinematics with the 6 deg ankle allowance (17.82 deg; the seed's 14.29 omits it)"),
     (P_STEP_TIME_S, "step_time_s", "s", 1000, 900, 1500, 1200,
      "Duration of one step: single stance plus double stance; default 1.2 s so that double "
      "stance (20 %) outlasts the clutch's unlock + relock, Ch. 3 footnote (docs/bench.md)"),

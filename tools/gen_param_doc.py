@@ -71,6 +71,8 @@ static split stance → walking angle. Defaults:
 - `stance_start_deg` = {d_stance_start_deg}: the Section 4.6 kinematics for the default pilot with the
   {d_front_ankle_flexion_deg}° front-ankle allowance of that section (the seed's printed 14.29° omits it; docs/gait.md);
   inside {lo_stance_start_deg}–{hi_stance_start_deg}.
+  Since issue 14 the gait no longer uses it: point 5 is derived from points 1 and 4 and the
+  step timing (the front knee stays locked through double stance, docs/gait.md §13).
 - `max_hip_flexion_deg` = {d_max_hip_flexion_deg}: Section 4.1 calls for an *exaggerated* peak flexion compared with
   the clinical gait (CGA peak ≈ 30°, Fig. 4.2); inside {lo_max_hip_flexion_deg}–{hi_max_hip_flexion_deg}.
 - `step_time_s` = {d_step_time_s}: Appendix D speaks of "a step time of approximately one second"; the

@@ -47,8 +47,10 @@ def test_walking_resembles_the_seeds_chapter_6(rep):
     assert c["n_single_stance"] >= 10
     # Sec. 6.1: "This reduced the step time down to about 1 second for continuous walking".
     # The default step is 1.2 s (double stance must outlast the clutch's unlock + relock,
-    # docs/bench.md section 6) and the FSM waits a few tens of ms for the relock confirmation.
-    assert 0.9 <= c["step_period_s"]["min"] and c["step_period_s"]["max"] <= 1.3
+    # docs/bench.md section 6) and the FSM waits a few tens of ms for the relock confirmation,
+    # and at the step ends for the feet (fsm.CONTACT_WAIT_MS, LIFT_WAIT_MS: docs/fsm.md).
+    assert 0.9 <= c["step_period_s"]["min"]
+    assert c["step_period_s"]["max"] <= 1.2 + (F.CONTACT_WAIT_MS + F.LIFT_WAIT_MS) / 1000.0
     # Fig. 6.4: "The stance knee is locked throughout the entire single stance phase"; locked
     # to flexion it may only extend
     assert c["stance_knee_locked_fraction"] == 1.0

@@ -308,6 +308,87 @@ def test_continuous_walking_while_forward_held():
     assert f.steps - steps0 == 4
 
 
+def _walking_rig_with_feet():
+    """A rig entering continuous walking whose FSM uses foot evidence (docs/fsm.md "Foot
+    evidence at the step ends"); _feet() says which feet are up."""
+    rig = Rig()
+    walk_to_split_stance(rig)
+    f = rig.fsm
+    f.foot_evidence = 1
+    rig.run(DWELL_MS, 0)
+    rig.press_fwd()
+    return rig, f
+
+
+def _feet(f, t_state, lift_at_ms, down_at_ms):
+    # bit leg = that foot is in the air: the back foot rises lift_at_ms after double stance
+    # entry, the swing foot comes down down_at_ms after the end of single stance (-1: never)
+    if f.state == DOUBLE_STANCE:
+        back = 1 - f.swing
+        return (1 << back) if lift_at_ms >= 0 and t_state >= lift_at_ms else 0
+    if f.state == SINGLE_STANCE:
+        late = t_state - f.plan.duration_ms[SINGLE_STANCE]
+        up = down_at_ms < 0 or late < down_at_ms
+        return (1 << f.swing) if up else 0
+    return 0
+
+
+def _walk_with_feet(lift_at_ms, down_at_ms, ticks):
+    rig, f = _walking_rig_with_feet()
+    log = [(f.state, f.swing, rig.ticks)]
+    for _ in range(ticks):
+        f.foot_up = _feet(f, f.t_ms + 1, lift_at_ms, down_at_ms)
+        rig.tick(0, 0, 1, 0)
+        if f.changed:
+            log.append((f.state, f.swing, rig.ticks))
+    return rig, f, log
+
+
+def test_step_ends_wait_for_the_feet():
+    # back foot up 60 ms before the end of double stance, swing foot down at once: the plan's
+    # timing, unchanged
+    rig, f, log = _walk_with_feet(DS_MS - 60, 0, 2 * STEP_MS + 50)
+    for k in range(0, 4, 2):
+        assert log[k + 2][2] - log[k][2] == SS_MS + DS_MS, log
+    assert f.lift_timeouts == 0 and f.contact_timeouts == 0
+    # the back foot lifts 80 ms late: single stance starts 80 ms late, swing leg flipped
+    rig, f, log = _walk_with_feet(DS_MS + 80, 0, 2 * STEP_MS + 300)
+    assert [s for s, _, _ in log[:4]] == [SINGLE_STANCE, DOUBLE_STANCE, SINGLE_STANCE,
+                                           DOUBLE_STANCE], log
+    assert log[2][2] - log[1][2] == DS_MS + 80
+    assert log[2][1] != log[1][1]
+    # the swing foot comes down 100 ms late: heel strike 100 ms late
+    rig, f, log = _walk_with_feet(DS_MS - 60, 100, STEP_MS + 200)
+    assert log[1][0] == DOUBLE_STANCE and log[1][2] - log[0][2] == SS_MS + 100, log
+    assert f.contact_timeouts == 0
+
+
+def test_no_lift_ends_the_walk_in_static_split_stance_with_knees_locked():
+    rig, f, log = _walk_with_feet(-1, 0, 2 * STEP_MS)
+    # single stance, double stance, then LIFT_WAIT_MS of waiting with both knees locked, then
+    # static split stance instead of the next single stance
+    assert [s for s, _, _ in log] == [SINGLE_STANCE, DOUBLE_STANCE, SSS], log
+    assert log[2][2] - log[1][2] == DS_MS + F.LIFT_WAIT_MS
+    assert f.lift_timeouts == 1
+    assert f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
+    # a swing foot that never comes down: heel strike after CONTACT_WAIT_MS anyway
+    rig, f, log = _walk_with_feet(DS_MS - 60, -1, STEP_MS)
+    assert log[1][0] == DOUBLE_STANCE and log[1][2] - log[0][2] == SS_MS + F.CONTACT_WAIT_MS
+    assert f.contact_timeouts == 1
+
+
+def test_knees_stay_locked_while_a_step_end_waits():
+    rig, f = _walking_rig_with_feet()
+    seen = 0
+    for _ in range(2 * STEP_MS):
+        f.foot_up = _feet(f, f.t_ms + 1, -1, 0)
+        rig.tick(0, 0, 1, 0)
+        if f.state == DOUBLE_STANCE and f.t_ms >= DS_MS:
+            seen += 1
+            assert f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
+    assert seen >= F.LIFT_WAIT_MS - 2
+
+
 def test_backward_while_walking_stops_at_split_stance_only():
     rig = Rig()
     walk_to_split_stance(rig)

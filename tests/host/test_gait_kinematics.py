@@ -167,3 +167,36 @@ def test_stance_trajectory_is_monotone():
     seq = [at(SINGLE_STANCE, 1, t)[0] for t in range(plan.duration_ms[SINGLE_STANCE])]
     seq += [at(DOUBLE_STANCE, 1, t)[0] for t in range(plan.duration_ms[DOUBLE_STANCE] + 1)]
     assert np.all(np.diff(seq) <= 1)
+
+
+def _ds_back_toe_rise_mm(v):
+    """Back toe height above the front heel (mm) at the start and end of double stance, for the
+    plan's double-stance hip references with both knees straight and the torso at its walking
+    angle (forward kinematics of this file, back toe pinned at the origin)."""
+    plan = gait.GaitPlan()
+    gait.build(v, plan)
+    k = gait.kinematics(v)
+    at = _sampler(plan)
+    t_ds = plan.duration_ms[DOUBLE_STANCE]
+    rise = []
+    for t in (0, t_ds):
+        front = at(DOUBLE_STANCE, 0, t)[0] / 1000.0
+        back = at(DOUBLE_STANCE, 1, t)[0] / 1000.0
+        heel, _ = front_heel(back, front, 0.0, k["torso_deg"], k["foot"], k["shank"], k["thigh"])
+        rise.append(-heel[1] * 1000.0)
+    return rise
+
+
+@pytest.mark.parametrize("kw", [{}, {"pilot_height_m": 1.52, "pilot_mass_kg": 50},
+                                {"pilot_height_m": 1.88, "pilot_mass_kg": 100},
+                                {"step_time_s": 0.9}, {"step_time_s": 1.5},
+                                {"max_hip_flexion_deg": 20}, {"max_hip_flexion_deg": 40},
+                                {"double_stance_pct": 15, "step_time_s": 1.5}])
+def test_locked_double_stance_lifts_the_back_toe(kw):
+    """docs/gait.md s.13: with both knees locked the double-stance references move the hip on,
+    so the straight back leg must leave the floor; the knee gate needs >= 5 mm of it
+    (knee_gate.LIFT_MM) before the FSM lets single stance start (fsm.LIFT_WAIT_MS)."""
+    from firmware.control import knee_gate
+    start, end = _ds_back_toe_rise_mm(_values(**kw))
+    assert abs(start) < 1.0, start            # heel strike: the triangle closes
+    assert end >= knee_gate.LIFT_MM + 3, end   # lifted, with margin, at the end of double stance
