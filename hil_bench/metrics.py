@@ -124,6 +124,7 @@ class Metrics:
                     else:
                         self.loaded_unlocks.append({"t_s": round(t, 3), "leg": leg,
                                                     "state": F.STATE_NAMES[st],
+                                                    "after": F.STATE_NAMES[fsm.prev_state],
                                                     "load_bw": round(load / self.bw, 3)})
             self.prev_engaged[leg] = eng
         if self.n < self.cap:

@@ -195,6 +195,10 @@ def run_one(spec, opts):
         "fault_from": F.STATE_NAMES[b.loop.fsm.fault_from] if b.loop.fsm.state == F.FAULT
         else None,
         "trips": trips,
+        # step ends that waited in vain for the feet (docs/fsm.md "Foot evidence at the step
+        # ends"): a lift timeout ends the walk in static split stance, the documented safe path
+        "lift_timeouts": int(b.loop.fsm.lift_timeouts),
+        "contact_timeouts": int(b.loop.fsm.contact_timeouts),
         "loaded_knee_unlocks": metrics.loaded_unlocks,
         "toe_clearance_per_step_m": toe,
         "toe_clearance_min_m": min(toe) if toe else None,

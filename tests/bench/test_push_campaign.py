@@ -35,9 +35,13 @@ def test_allowed_states_follow_the_set_points():
     taller = list(old)
     taller[P.P_PILOT_HEIGHT_M] = 1850
     assert "static_split_stance" in PC.allowed_states(old, taller)
-    # a new stance start (node 5) moves the front hip of static split stance
+    # a new step timing moves the front hip of static split stance (node 5 is derived from the
+    # double-stance share since issue 14, docs/gait.md s.13); stance_start_deg no longer does
     other = list(old)
-    other[P.P_STANCE_START_DEG] = 15000
+    other[P.P_DOUBLE_STANCE_PCT] = P.from_value(P.P_DOUBLE_STANCE_PCT, 15)
+    retired = list(old)
+    retired[P.P_STANCE_START_DEG] = 15000
+    assert "static_split_stance" in PC.allowed_states(old, retired)
     assert PC.allowed_states(old, other) == {"seated", "bent_forward", "standing"}
     # a new standing angle keeps split stance but not standing
     lean = list(old)

@@ -6,8 +6,9 @@ Chapter 6; a pass there can be a property of that seed.  Here the walk scenario
 two more noise seeds with the default pilot and on a small and a large pilot (the 5th-percentile
 woman's height and the 95th-percentile man's, anthropometry.SIZE_RANGE), four processes in
 parallel (about 1-2 min of wall time on 2 cores).  What must hold on every one: the pilot does not
-fall, and either the walk completes or the firmware stopped it the documented safe way (FAULT
-from the knee gate, docs/fsm.md "Unlock gate").  The campaign-wide targets are
+fall, and either the walk completes or the firmware stopped it one of the documented safe ways
+(FAULT from the knee gate, docs/fsm.md "Unlock gate"; static split stance when a back foot did not
+lift, "Foot evidence at the step ends").  The campaign-wide targets are
 `make walk-campaign`'s.
 """
 
@@ -42,6 +43,10 @@ def test_no_fall_and_a_safe_end(runs, case):
     if r["final_state"] == "fault":
         # the documented safe path: the gate kept a loaded knee locked and tripped
         assert "knee_guard" in r["trips"], r["trips"]
+    elif r["final_state"] == "static_split_stance":
+        # the other one: a back foot that did not lift ended the walk in static split stance,
+        # both knees locked (docs/fsm.md "Foot evidence at the step ends")
+        assert r["lift_timeouts"] >= 1, r
     else:
         assert r["final_state"] == "standing" and r["steps"] >= 8, (r["final_state"], r["steps"])
 
