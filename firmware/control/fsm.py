@@ -129,6 +129,8 @@ class GaitFSM:
         # foot evidence for the step ends (LIFT_WAIT_MS): used once the loop sets foot_evidence
         # (a bare FSM, as in the FSM's own tests, keeps the plan's timing)
         self.foot_evidence = 0
+        self.releasing = 0            # ms since a start from static split stance let go of the
+        #                               back knee (0 = not starting)
         self.foot_up = 0
         self.lift_timeouts = 0        # double stances that ended in static split stance: no lift
         self.contact_timeouts = 0     # single stances that ended with the swing foot still up
@@ -245,6 +247,7 @@ class GaitFSM:
         self.transitions += 1
         self.waiting = 0
         self._kc_until = -1
+        self.releasing = 0
         if s == FIRST_STEP or s == SINGLE_STANCE:
             self.steps += 1
         if s == STATIC_SPLIT_STANCE or s == FAULT:
@@ -358,16 +361,33 @@ class GaitFSM:
                 nxt = _FWD[s]
             elif back_edge and not fwd_edge:
                 nxt = _BACK[s]
-            if nxt != _NO_STATE:
+            if self.releasing:
+                # a start from static split stance (below): the back knee is being let go;
+                # the swing starts once the clutch has had its unlock lead time
+                self.releasing += 1
+                if self.releasing > self.plan.unlock_lead_ms:
+                    self._enter(SINGLE_STANCE, self.swing)
+            elif nxt != _NO_STATE:
                 sw = self.swing
                 if nxt == FIRST_STEP:
                     sw = LEFT   # "the first step state always has the left leg be the swing leg"
-                if self._guard_ok(nxt, sw):
-                    self._enter(nxt, sw)
-                else:
+                if not self._guard_ok(nxt, sw):
                     self.refused += 1
+                elif nxt == SINGLE_STANCE:
+                    # Walking on from static split stance (issue 14, docs/fsm.md "Starting from
+                    # static split stance"): the back leg rests unloaded, but a swing hip that
+                    # flexes while its knee is still locked presses the straight leg into the
+                    # floor and loads it just as the clutch lets go.  So the back knee is let go
+                    # first, in static split stance, and the swing starts unlock_lead_ms later.
+                    self.releasing = 1
+                    self._kc_until = -1
+                else:
+                    self._enter(nxt, sw)
         if self.t_ms >= self._kc_until or self.plan is not self._kc_plan:
             self._knees()
+        if self.releasing:
+            self.knee_cmd[self.swing] = 0      # the back knee, let go before the swing
+            self._kc_until = -1
         # (else nothing the knee commands depend on has changed since _knees() computed them:
         # the same state entry, knee wait and plan, and t_ms has not reached the next unlock /
         # lock time of the schedule)

@@ -77,6 +77,8 @@ class GaitPlan:
         self.kp = array("i", [0] * n2)
         self.kd = array("i", [0] * n2)
         self.lock_timeout_ms = 500
+        self.unlock_lead_ms = 150    # knee_unlock_lead_ms: a start from static split stance
+        #                              releases the back knee this long before the swing (fsm.py)
         self.values = None
         self.seq = 0
         self.crc = 0
@@ -358,6 +360,7 @@ def build(values, plan):
                          % (T, t_ds, t_max))
     lock_lead = int(_v(values, P.P_KNEE_LOCK_LEAD_MS) + 0.5)      # ms
     unlock_lead = int(_v(values, P.P_KNEE_UNLOCK_LEAD_MS) + 0.5)
+    plan.unlock_lead_ms = unlock_lead
 
     A1, A2, A3, A4, A5 = _mdeg(p1), _mdeg(p2), _mdeg(p3), _mdeg(p4), _mdeg(p5)
     S, SEAT, BENT = _mdeg(standing), _mdeg(seated), _mdeg(bent)

@@ -220,7 +220,8 @@ class KneeGate:
                 self.wait_ms[leg] = 0
                 self.skip[leg] = 0
         if s != F.FIRST_STEP and s != F.SINGLE_STANCE and not (s == F.DOUBLE_STANCE
-                                                                and self.gate_double):
+                                                                and self.gate_double) \
+                and not (s == F.STATIC_SPLIT_STANCE and fsm.releasing):
             return
         kc = out[_O_KNEE_CMD]
         if kc & 3 == 3:

@@ -146,9 +146,11 @@ _MASK30 = const(0x3FFFFFFF)
 #   _WALK:    the therapist's walking envelope applies to the measured hips.
 #   _SWING_UNLOCK: which knee may be commanded unlocked: 1 = the swing-role leg, 3 = both, 0 none
 #   (docs/fsm.md "Knee schedule and its safety overrides"; this is an independent cross-check).
+#   Static split stance: the back (swing-role) knee, let go before the swing when the pilot
+#   walks on (fsm.releasing, docs/fsm.md "Starting from static split stance").
 _UPRIGHT = bytes((0, 0, 0, 0, 0, 1, 0, 1, 1, 1, 1, 1, 0))
 _WALK = bytes((0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 0, 0))
-_SWING_UNLOCK = bytes((0, 0, 0, 0, 0, 0, 3, 1, 0, 1, 1, 0, 0))
+_SWING_UNLOCK = bytes((0, 0, 0, 0, 0, 0, 3, 1, 1, 1, 1, 0, 0))
 _ACTIVE = bytes((0, 1, 0, 1, 1, 0, 1, 1, 0, 1, 1, 1, 0))
 _STATIC = bytes((1, 0, 1, 0, 0, 1, 0, 0, 1, 0, 0, 0, 0))
 

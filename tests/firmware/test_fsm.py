@@ -29,6 +29,8 @@ DS_LOCK_MS = 110                                   # front knee locks at the end
 class FakePlan:
     def __init__(self, scale=1):
         n = F.N_STATES
+        # a start from static split stance lets the back knee go this long before the swing
+        self.unlock_lead_ms = LEAD_MS
         self.duration_ms = array("i", [0] * n)
         self.knee_default = array("i", [1] * (2 * n))
         self.knee_unlock_ms = array("i", [-1] * (2 * n))
@@ -119,7 +121,16 @@ class Rig:
             self.tick(0, 0, fh, 0)
 
     def press_fwd(self):
+        # In static split stance a forward press first lets the back knee go and starts the
+        # swing unlock_lead_ms later (docs/fsm.md "Starting from static split stance"): hold
+        # forward through that, as a pilot walking on does.
+        start = self.fsm.state == SSS
         self.tick(1, 0, 1, 0)
+        if start:
+            for _ in range(self.plan.unlock_lead_ms + 2):
+                if self.fsm.state != SSS:
+                    break
+                self.tick(0, 0, 1, 0)
 
     def press_back(self):
         self.tick(0, 1, 0, 0)
@@ -214,6 +225,9 @@ def test_full_session_visits_all_states_in_seed_order():
         s = log[k][0]
         if F.is_active(s):
             assert log[k + 1][2] - log[k][2] == rig.plan.duration_ms[s], (s, log[k], log[k + 1])
+        elif s == SSS and log[k + 1][0] == SINGLE_STANCE:
+            # walking on from static split stance: the back knee's unlock lead first
+            assert log[k + 1][2] - log[k][2] == DWELL_MS + 1 + LEAD_MS
         else:
             assert log[k + 1][2] - log[k][2] == DWELL_MS + 1
     f = rig.fsm
@@ -389,6 +403,34 @@ def test_knees_stay_locked_while_a_step_end_waits():
     assert seen >= F.LIFT_WAIT_MS - 2
 
 
+def test_walking_on_from_static_split_stance_lets_the_back_knee_go_first():
+    # docs/fsm.md "Starting from static split stance" (issue 14)
+    rig = Rig()
+    walk_to_split_stance(rig)
+    f = rig.fsm
+    rig.run(DWELL_MS, 0)
+    back = f.swing
+    rig.tick(1, 0, 1, 0)                       # the press
+    assert f.state == SSS and f.releasing == 1
+    assert f.knee_cmd[back] == 0 and f.knee_cmd[1 - back] == 1
+    for i in range(LEAD_MS - 1):
+        rig.tick(0, 1 if i == 10 else 0, 0, 0)  # a backward press meanwhile: the step goes on
+        assert f.state == SSS and f.knee_cmd[back] == 0 and f.knee_cmd[1 - back] == 1
+    rig.tick(0, 0, 0, 0)
+    assert f.state == SINGLE_STANCE and f.swing == back and f.releasing == 0
+    assert f.knee_cmd[back] == 0 and f.knee_cmd[1 - back] == 1
+    # a fault while the back knee is being let go: FAULT, both knees locked
+    rig2 = Rig()
+    walk_to_split_stance(rig2)
+    g = rig2.fsm
+    rig2.run(DWELL_MS, 0)
+    rig2.tick(1, 0, 1, 0)
+    rig2.run(20, 0)
+    rig2.tick(0, 0, 0, 1)
+    assert g.state == FAULT and g.releasing == 0
+    assert g.knee_cmd[0] == 1 and g.knee_cmd[1] == 1
+
+
 def test_backward_while_walking_stops_at_split_stance_only():
     rig = Rig()
     walk_to_split_stance(rig)
@@ -440,11 +482,13 @@ def test_both_buttons_at_once_are_ignored():
     assert rig.fsm.state == SEATED and rig.fsm.transitions == 0
 
 
-def expected_knees(state, swing, t):
+def expected_knees(state, swing, t, releasing=0):
     """(cmd LEFT, cmd RIGHT) from the seed's knee schedule (Sections 4.4-4.6) + FakePlan times."""
     sw = 1
     st = 1
-    if state == SITTING_DOWN:
+    if state == SSS and releasing:
+        sw = 0                                   # walking on: the back knee goes first (issue 14)
+    elif state == SITTING_DOWN:
         sw = st = 0                              # "The knees are unlocked"
     elif state == FIRST_STEP:
         sw = 0 if t < FS_LOCK_MS else 1          # unlocked at start, locks at peak flexion
@@ -463,7 +507,7 @@ def test_knee_schedule_per_state():
     seen = set()
     for _ in range(40000):
         pilot.tick(rig)
-        exp = expected_knees(f.state, f.swing, f.t_ms)
+        exp = expected_knees(f.state, f.swing, f.t_ms, f.releasing)
         assert (f.knee_cmd[0], f.knee_cmd[1]) == exp, (F.STATE_NAMES[f.state], f.swing, f.t_ms)
         seen.add(f.state)
         if pilot.done() and f.state == SEATED and f.t_ms > 10:
@@ -479,6 +523,8 @@ def test_hostile_plan_cannot_unlock_a_loaded_knee():
         pilot.tick(rig)
         s = f.state
         loaded = LOADED_CMD[s]
+        if f.releasing:
+            loaded &= 2      # walking on from static split stance: the back knee goes first
         if loaded & 1:
             assert f.knee_cmd[f.swing] == 1, (F.STATE_NAMES[s], f.t_ms)
         if loaded & 2:
@@ -550,11 +596,16 @@ def random_session(seed, ticks, visited):
         if s == FIRST_STEP:
             assert f.swing == LEFT
         m = LOADED_CMD[s]
+        p = LOADED_PHYS[s]
+        if f.releasing:
+            # walking on from static split stance: the back leg rests unloaded and its knee is
+            # let go before the swing (docs/fsm.md "Starting from static split stance")
+            m &= 2
+            p &= 2
         if m & 1:
             assert f.knee_cmd[f.swing] == 1, (seed, F.STATE_NAMES[s], f.t_ms)
         if m & 2:
             assert f.knee_cmd[1 - f.swing] == 1, (seed, F.STATE_NAMES[s], f.t_ms)
-        p = LOADED_PHYS[s]
         if s == DOUBLE_STANCE and f.changed:
             p = 3     # heel strike: the front knee is locked when the heel lands
         if p & 1:

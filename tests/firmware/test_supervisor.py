@@ -300,20 +300,20 @@ def _guard(state, swing, kc):
 
 def test_loaded_knee_unlock_is_overridden():
     # docs/fsm.md: static states lock both knees; walking unlocks only the swing / front knee
-    for st in (F.SEATED, F.BENT_FORWARD, F.STANDING, SSS, F.STANDING_UP, F.FEET_TOGETHER,
-               F.FAULT):
+    for st in (F.SEATED, F.BENT_FORWARD, F.STANDING, F.STANDING_UP, F.FEET_TOGETHER, F.FAULT):
         for kc in (0, 1, 2):
             sup, got = _guard(st, F.LEFT, kc)
             assert got == 3, (st, kc)
             assert sup.trips & S.T_KNEE_GUARD
-    # single stance / first step / double stance: the stance-role knee stays locked
-    for st in (F.FIRST_STEP, F.SINGLE_STANCE, F.DOUBLE_STANCE):
+    # single stance / first step / double stance, and static split stance (whose back knee
+    # goes first when the pilot walks on, fsm.releasing): the stance-role knee stays locked
+    for st in (F.FIRST_STEP, F.SINGLE_STANCE, F.DOUBLE_STANCE, SSS):
         sup, got = _guard(st, F.LEFT, 1)          # left = swing locked, right (stance) unlocked
         assert got == 3 and sup.trips & S.T_KNEE_GUARD
 
 
 def test_seed_unlocks_pass_the_guard():
-    for st in (F.FIRST_STEP, F.SINGLE_STANCE, F.DOUBLE_STANCE):
+    for st in (F.FIRST_STEP, F.SINGLE_STANCE, F.DOUBLE_STANCE, SSS):
         sup, got = _guard(st, F.RIGHT, 1)         # right = swing role unlocked: by design
         assert got == 1 and sup.trips == 0
     sup, got = _guard(F.SITTING_DOWN, F.LEFT, 0)  # "The knees are unlocked" (Section 4.5)
