@@ -41,8 +41,10 @@ def test_no_fall_and_a_safe_end(runs, case):
     assert not r.get("refused"), r.get("refused")
     assert not r["fall"], (r["fall_reason"], r["fall_t_s"])
     if r["final_state"] == "fault":
-        # the documented safe path: the gate kept a loaded knee locked and tripped
-        assert "knee_guard" in r["trips"], r["trips"]
+        # a documented safe path: the gate kept a loaded knee locked and tripped, or the
+        # supervisor stopped a walk whose hips could not follow (tracking, docs/safety.md);
+        # FAULT holds the posture, and the run watched it for a fall afterwards (above)
+        assert set(r["trips"]) & {"knee_guard", "tracking"}, r["trips"]
     elif r["final_state"] == "static_split_stance":
         # the other one: a back foot that did not lift ended the walk in static split stance,
         # both knees locked (docs/fsm.md "Foot evidence at the step ends")
