@@ -59,8 +59,9 @@ ALLOWANCE = "allowance=%d" % T.STAND_IN_ALLOWANCE
 REQUIRED_FREE_PCT = 30
 # The boot (Loop: the plan's construction, floats and scratch banks on a heap the stand-ins
 # fragment) must still succeed with this much of the board heap taken away: 28 KiB ran, 32 KiB
-# did not (docs/performance.md §9.2).
-HEADROOM_BALLAST = 28672
+# did not (docs/performance.md §9.2); since the third issue-13 round and issue 14's step-end
+# evidence (+0.9 KB of firmware high-water) 26 KiB runs and 28 KiB does not (§10.12).
+HEADROOM_BALLAST = 26624
 
 JOBS = (  # name, variant, module, argv, timeout s
     ("ticks_m4", "PYBV11-3M", "tests.firmware.perf_tick", ("ticks", "1"), 3600),
