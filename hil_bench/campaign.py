@@ -124,8 +124,11 @@ FAULTS = [
          expect="warn"),
     dict(name="ble_fragmentation_1_byte", group="ble", target="ble", set={"mtu": 4},
          expect="tolerate"),
+    # 1e-2 per byte on the crutch's 5 Hz heartbeats is ~1.2 errors expected in the default 3 s:
+    # whether one comes depended on the seed's draws.  10 s of traffic (~4 expected) makes the
+    # case about the detection, not about the draw.
     dict(name="ble_bit_errors_1e-2", group="ble", target="ble", set={"bit_error_prob": 0.01},
-         expect="warn"),
+         expect="warn", min_window_s=10.0),
     dict(name="ble_pilot_disconnect", group="ble", target="ble", call="disconnect",
          args=["pilot"], expect="warn", timings=S2),
     dict(name="ble_pilot_heartbeat_loss", group="ble", target="ble",
@@ -373,7 +376,7 @@ class _Ctx:
         self.t_wall = time.time()
         self.opts = opts
         self.sc = sc = S.load(opts["scenario"])
-        self.window = float(opts.get("window", 3.0))
+        self.window = _window(opts, case)
         boot_kw = {}
         self.pinfo = None
         if case is not None and str(case.get("special", "")).startswith("params:"):
@@ -441,6 +444,12 @@ def run_case(case, opts):
     return ctx.result(case)
 
 
+def _window(opts, case):
+    """Seconds watched after the injection: --window, or the case's own minimum if longer."""
+    w = float(opts.get("window", 3.0))
+    return max(w, float((case or {}).get("min_window_s", 0.0)))
+
+
 def run_group(cases, opts):
     """Cases that share one injection moment: play the scenario once up to the trigger, then
     fork one child process per case, which injects its fault and runs the window (the bench is
@@ -467,6 +476,7 @@ def run_group(cases, opts):
                 signal.alarm(CHILD_TIMEOUT_S)        # a hung child reports instead of hanging
                 ctx.t_wall = time.time()
                 ctx.watch.case = c
+                ctx.window = ctx.watch.window_s = _window(opts, c)
                 ctx.watch.armed = True
                 ctx.watch.inject()
                 ctx.run("window")

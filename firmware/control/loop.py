@@ -25,6 +25,7 @@ from firmware.control.supervisor import Supervisor
 from firmware.drivers.feedback import CUE_REJECTED
 
 # Measurement vector filled by hw.read() (units: docs/architecture.md).
+FEET_EVERY_MS = const(10)     # foot evidence while a step end waits: every 10 ms (fsm.py)
 M_HIP_L = const(0)
 M_HIP_R = const(1)
 M_KNEE_L = const(2)
@@ -349,10 +350,12 @@ class Loop:
         # 4. FSM step (button events, trajectory end, knee lock confirmation, faults)
         fsm.knee_locked = meas[M_KNEE_LOCKED] & 3   # (fsm.set_knee_feedback, written out)
         s = fsm.state
-        if (s == F.DOUBLE_STANCE or s == F.SINGLE_STANCE) and \
-                fsm.t_ms + 1 >= fsm.plan.duration_ms[s]:
-            # the step's end is due: which feet are in the air (fsm.LIFT_WAIT_MS)
-            fsm.foot_up = self.gate.feet_up(meas, fsm.plan)
+        if s == F.DOUBLE_STANCE or s == F.SINGLE_STANCE:
+            late = fsm.t_ms + 1 - fsm.plan.duration_ms[s]
+            if late >= 0 and late % FEET_EVERY_MS == 0:
+                # the step's end is due: which feet are in the air (fsm.LIFT_WAIT_MS); while
+                # the FSM waits, again every FEET_EVERY_MS (the knee encoders run at 200 Hz)
+                fsm.foot_up = self.gate.feet_up(meas, fsm.plan)
         self._fsm_step(fwd_edge, back_edge, fwd_held, fault)
         state = fsm.state
         if state == F.FAULT and fsm.changed:
