@@ -253,6 +253,15 @@ class GaitFSM:
         if s == STATIC_SPLIT_STANCE or s == FAULT:
             self.stop_request = 0
 
+    def cancel_release(self):
+        """A start from static split stance that must not go on (the supervisor refuses the
+        walk meanwhile): stay in static split stance, the back knee commanded locked again."""
+        if self.releasing:
+            self.releasing = 0
+            self.refused += 1
+            self._kc_until = -1
+            self._knees()
+
     def _guard_ok(self, s, swing):
         # The knees state s loads from its first tick are confirmed locked.
         g = _GUARD[s]

@@ -24,8 +24,9 @@ from firmware.control.knee_gate import KneeGate
 from firmware.control.supervisor import Supervisor
 from firmware.drivers.feedback import CUE_REJECTED
 
-# Measurement vector filled by hw.read() (units: docs/architecture.md).
 FEET_EVERY_MS = const(10)     # foot evidence while a step end waits: every 10 ms (fsm.py)
+
+# Measurement vector filled by hw.read() (units: docs/architecture.md).
 M_HIP_L = const(0)
 M_HIP_R = const(1)
 M_KNEE_L = const(2)
@@ -346,6 +347,11 @@ class Loop:
             if s == F.FIRST_STEP or s == F.SINGLE_STANCE or s == F.DOUBLE_STANCE:
                 fsm.stop_request = 1
         fwd_edge = self._sup_gate(fwd_edge, fsm.state)
+        if fsm.releasing and (sup.block_walk or sup.stop):
+            # a walk that is letting its back knee go (fsm.py) and that the supervisor would now
+            # refuse: it does not start, and the knee locks again
+            fsm.cancel_release()
+            sup.cue = CUE_REJECTED
 
         # 4. FSM step (button events, trajectory end, knee lock confirmation, faults)
         fsm.knee_locked = meas[M_KNEE_LOCKED] & 3   # (fsm.set_knee_feedback, written out)

@@ -419,6 +419,19 @@ def test_walking_on_from_static_split_stance_lets_the_back_knee_go_first():
     rig.tick(0, 0, 0, 0)
     assert f.state == SINGLE_STANCE and f.swing == back and f.releasing == 0
     assert f.knee_cmd[back] == 0 and f.knee_cmd[1 - back] == 1
+    # a walk the supervisor refuses meanwhile (low battery): it does not start, the knee locks
+    rig3 = Rig()
+    walk_to_split_stance(rig3)
+    h = rig3.fsm
+    rig3.run(DWELL_MS, 0)
+    rig3.tick(1, 0, 1, 0)
+    rig3.run(30, 0)
+    refused = h.refused
+    h.cancel_release()
+    assert h.releasing == 0 and h.refused == refused + 1
+    assert h.knee_cmd[0] == 1 and h.knee_cmd[1] == 1
+    rig3.run(2 * LEAD_MS, 0)
+    assert h.state == SSS and h.knee_cmd[0] == 1 and h.knee_cmd[1] == 1
     # a fault while the back knee is being let go: FAULT, both knees locked
     rig2 = Rig()
     walk_to_split_stance(rig2)
