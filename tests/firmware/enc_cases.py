@@ -13,19 +13,10 @@ from array import array
 
 from firmware.drivers import as5048a as A
 from firmware import fixed as FX
-
-
-class Lcg:
-    # deterministic pseudo-random values, the same on every runtime (31-bit safe)
-    def __init__(self, seed):
-        self.s = seed
-
-    def u16(self):
-        self.s = (self.s * 1103515245 + 12345) & 0x7FFFFFFF
-        return self.s >> 15
-
-    def below(self, n):
-        return ((self.u16() << 15) | (self.u16() & 0x7FFF)) % n
+try:
+    from tests.firmware.lcg import Lcg
+except ImportError:      # the emulated boards import the case modules from their own folder
+    from lcg import Lcg
 
 
 class Bus:

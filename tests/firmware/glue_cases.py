@@ -14,25 +14,13 @@ from firmware import hw as HW
 from firmware.control import loop as L
 from firmware.control import supervisor as SV
 from firmware.drivers import can_drive as CAN
+try:
+    from tests.firmware.lcg import Lcg
+except ImportError:      # the emulated boards import the case modules from their own folder
+    from lcg import Lcg
 
 EDGE = (0, 1, -1, 2147483647, -2147483648, 0x3FFFFFFF, -0x40000000, 5, 6, 4, 8)
 AGES = (0, 1, 4, 5, 6, 7, 0x3FFFFFFE, 0x3FFFFFFF)
-
-
-class Lcg:
-    def __init__(self, seed):
-        self.s = seed
-
-    def u16(self):
-        self.s = (self.s * 1103515245 + 12345) & 0x7FFFFFFF
-        return self.s >> 15
-
-    def below(self, n):
-        return ((self.u16() << 15) | (self.u16() & 0x7FFF)) % n
-
-    def i32(self):
-        v = (self.u16() << 16) | self.u16()
-        return v - 0x100000000 if v & 0x80000000 else v
 
 
 def _flag_word(rng, masks):

@@ -14,26 +14,10 @@ from array import array
 
 from firmware.control import supervisor as S
 from firmware.control import loop as L
-
-
-class Lcg:
-    # deterministic pseudo-random values, the same on every runtime (31-bit safe)
-    def __init__(self, seed):
-        self.s = seed
-
-    def u16(self):
-        self.s = (self.s * 1103515245 + 12345) & 0x7FFFFFFF
-        return self.s >> 15
-
-    def below(self, n):
-        return ((self.u16() << 15) | (self.u16() & 0x7FFF)) % n
-
-    def span(self, lo, hi):
-        return lo + self.below(hi - lo + 1)
-
-    def i32(self):
-        v = (self.u16() << 16) | self.u16()
-        return v - 0x100000000 if v & 0x80000000 else v
+try:
+    from tests.firmware.lcg import Lcg
+except ImportError:      # the emulated boards import the case modules from their own folder
+    from lcg import Lcg
 
 
 # The layout words this file touches (supervisor.py _S_*, _L_*: MicroPython drops underscore

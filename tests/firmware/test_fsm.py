@@ -403,14 +403,19 @@ def test_knees_stay_locked_while_a_step_end_waits():
     assert seen >= F.LIFT_WAIT_MS - 2
 
 
-def test_walking_on_from_static_split_stance_lets_the_back_knee_go_first():
-    # docs/fsm.md "Starting from static split stance" (issue 14)
+def _pressed_in_split_stance():
+    """A rig that has just pressed forward in static split stance (the back knee goes first)."""
     rig = Rig()
     walk_to_split_stance(rig)
-    f = rig.fsm
     rig.run(DWELL_MS, 0)
+    rig.tick(1, 0, 1, 0)
+    return rig, rig.fsm
+
+
+def test_walking_on_from_static_split_stance_lets_the_back_knee_go_first():
+    # docs/fsm.md "Starting from static split stance" (issue 14)
+    rig, f = _pressed_in_split_stance()
     back = f.swing
-    rig.tick(1, 0, 1, 0)                       # the press
     assert f.state == SSS and f.releasing == 1
     assert f.knee_cmd[back] == 0 and f.knee_cmd[1 - back] == 1
     for i in range(LEAD_MS - 1):
@@ -420,28 +425,20 @@ def test_walking_on_from_static_split_stance_lets_the_back_knee_go_first():
     assert f.state == SINGLE_STANCE and f.swing == back and f.releasing == 0
     assert f.knee_cmd[back] == 0 and f.knee_cmd[1 - back] == 1
     # a walk the supervisor refuses meanwhile (low battery): it does not start, the knee locks
-    rig3 = Rig()
-    walk_to_split_stance(rig3)
-    h = rig3.fsm
-    rig3.run(DWELL_MS, 0)
-    rig3.tick(1, 0, 1, 0)
-    rig3.run(30, 0)
-    refused = h.refused
-    h.cancel_release()
-    assert h.releasing == 0 and h.refused == refused + 1
-    assert h.knee_cmd[0] == 1 and h.knee_cmd[1] == 1
-    rig3.run(2 * LEAD_MS, 0)
-    assert h.state == SSS and h.knee_cmd[0] == 1 and h.knee_cmd[1] == 1
+    rig, f = _pressed_in_split_stance()
+    rig.run(30, 0)
+    refused = f.refused
+    f.cancel_release()
+    assert f.releasing == 0 and f.refused == refused + 1
+    assert f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
+    rig.run(2 * LEAD_MS, 0)
+    assert f.state == SSS and f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
     # a fault while the back knee is being let go: FAULT, both knees locked
-    rig2 = Rig()
-    walk_to_split_stance(rig2)
-    g = rig2.fsm
-    rig2.run(DWELL_MS, 0)
-    rig2.tick(1, 0, 1, 0)
-    rig2.run(20, 0)
-    rig2.tick(0, 0, 0, 1)
-    assert g.state == FAULT and g.releasing == 0
-    assert g.knee_cmd[0] == 1 and g.knee_cmd[1] == 1
+    rig, f = _pressed_in_split_stance()
+    rig.run(20, 0)
+    rig.tick(0, 0, 0, 1)
+    assert f.state == FAULT and f.releasing == 0
+    assert f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
 
 
 def test_backward_while_walking_stops_at_split_stance_only():

@@ -11,6 +11,10 @@ from firmware.drivers import as5048a as ENC
 from firmware.drivers import sdlog as SD
 from firmware.drivers import mpu9250 as IMU
 from firmware import fixed as FX
+try:
+    from tests.firmware.lcg import Lcg
+except ImportError:      # the emulated boards import the case modules from their own folder
+    from lcg import Lcg
 
 
 def _popcount(w):
@@ -49,25 +53,11 @@ def test_parity_viper_equals_plain_on_every_word():
         w += 1
 
 
-class _Lcg:
-    # deterministic pseudo-random int32 values, the same on every runtime (31-bit safe)
-    def __init__(self, seed):
-        self.s = seed
-
-    def u16(self):
-        self.s = (self.s * 1103515245 + 12345) & 0x7FFFFFFF
-        return self.s >> 15
-
-    def i32(self):
-        v = (self.u16() << 16) | self.u16()
-        return v - 0x100000000 if v & 0x80000000 else v
-
-
 _EDGES = (0, 1, -1, 255, 256, -256, 65535, 65536, -65536, 0x7FFFFFFF, -0x80000000, 70000, -7)
 
 
 def _records(n):
-    rng = _Lcg(12345)
+    rng = Lcg(12345)
     for i in range(n):
         rec = array("i", [0] * SD.N_FIELDS)
         for k in range(SD.N_FIELDS):
@@ -122,7 +112,7 @@ def _atan_args(n):
     for a in e:
         for b in e:
             yield a, b
-    rng = _Lcg(777)
+    rng = Lcg(777)
     for i in range(n):
         shift = rng.u16() % 30
         y = (rng.i32() >> 2) >> shift
@@ -190,7 +180,7 @@ def test_pd_torque_viper_equals_plain():
     # thermal state carried along on both sides (saturation, derating and the clamps included)
     from firmware.control import controller as C
 
-    rng = _Lcg(7)
+    rng = Lcg(7)
     io_a = array("i", [0] * C.IO_WORDS)
     io_b = array("i", [0] * C.IO_WORDS)
     st_a = [array("i", [0, 0]), array("i", [C.TORQUE_PEAK_MNM] * 2), array("i", [0, 0])]
@@ -264,7 +254,7 @@ _RATED = (419, 1, 7, 1000, 32767)
 def _can_frames(n, seed):
     # (cob, dlc, data): TPDO1 / TPDO2 / EMCY / heartbeat / SDO / RPDO / SYNC of the two known
     # nodes and of unknown ones, every dlc, edge bytes (sign bits, the top byte's range limits)
-    rng = _Lcg(seed)
+    rng = Lcg(seed)
     fns = (0x180, 0x280, 0x180, 0x280, 0x080, 0x700, 0x580, 0x200, 0x000)
     nodes = (5, 6, 5, 6, 7, 0, 0x7F)
     edge = (0x00, 0xFF, 0x80, 0x7F, 0x3F, 0x40, 0xBF, 0xC0, 0x01)
@@ -281,7 +271,7 @@ def test_can_rx_plain_against_struct():
     # the decode by the frame layouts of FS §5 (struct), the scaling by an independent rounding
     from firmware.drivers import can_drive as CAN
 
-    rng = _Lcg(21)
+    rng = Lcg(21)
     for rated in _RATED:
         st = _can_state(rated, rng)
         fb_num, fb_den, fb_lim = st[CAN.S_FB_NUM], st[CAN.S_FB_DEN], st[CAN.S_FB_LIM]
@@ -357,9 +347,9 @@ def test_can_drain_plain_runs_the_frames_through_can_rx_plain():
     from firmware.drivers import can_drive as CAN
     from hil_bench.stand_ins.chips.stub_cia402 import FakeCAN
 
-    rng = _Lcg(3)
+    rng = Lcg(3)
     a = _can_state(419, rng)
-    b = _can_state(419, _Lcg(3))
+    b = _can_state(419, Lcg(3))
     frames = list(_can_frames(20, 5))
     can = FakeCAN(depth=32)
     d = bytearray(8)
@@ -387,8 +377,8 @@ def test_can_drain_viper_equals_plain():
         return
     assert CAN.can_drain is K.can_drain
     for rated in _RATED:
-        a = _can_state(rated, _Lcg(rated))
-        b = _can_state(rated, _Lcg(rated))
+        a = _can_state(rated, Lcg(rated))
+        b = _can_state(rated, Lcg(rated))
         frames = list(_can_frames(1200, rated + 1))
         i = 0
         while i < len(frames):
@@ -421,7 +411,7 @@ def _post_cases(st, rng, i):
 def test_can_post_plain_examples():
     from firmware.drivers import can_drive as CAN
 
-    st = _can_state(419, _Lcg(5))
+    st = _can_state(419, Lcg(5))
     for leg in (0, 1):
         st[CAN.S_GOT + leg] = 3
         st[CAN.S_PS + leg] = CAN.PS_OPERATION_ENABLED
@@ -450,10 +440,10 @@ def test_can_post_viper_equals_plain():
     if K.can_post is None:
         return
     assert CAN.can_post is K.can_post
-    a = _can_state(419, _Lcg(9))
-    b = _can_state(419, _Lcg(9))
-    ra = _Lcg(31)
-    rb = _Lcg(31)
+    a = _can_state(419, Lcg(9))
+    b = _can_state(419, Lcg(9))
+    ra = Lcg(31)
+    rb = Lcg(31)
     for i in range(3000):
         sa = _post_cases(a, ra, i)
         sb = _post_cases(b, rb, i)
@@ -484,7 +474,7 @@ def test_rpdo_pack_plain_against_struct():
     # an enabled drive, clamped, scaled (independent rounding), clamped to the peak per mille
     from firmware.drivers import can_drive as CAN
 
-    rng = _Lcg(41)
+    rng = Lcg(41)
     for rated in _RATED:
         st = _can_state(rated, rng)
         for i in range(600):
@@ -522,10 +512,10 @@ def test_rpdo_pack_viper_equals_plain():
         return
     assert CAN.rpdo_pack is K.rpdo_pack
     for rated in _RATED:
-        a = _can_state(rated, _Lcg(rated))
-        b = _can_state(rated, _Lcg(rated))
-        ra = _Lcg(rated + 3)
-        rb = _Lcg(rated + 3)
+        a = _can_state(rated, Lcg(rated))
+        b = _can_state(rated, Lcg(rated))
+        ra = Lcg(rated + 3)
+        rb = Lcg(rated + 3)
         for i in range(1500):
             ta = _pack_cases(a, ra, i)
             tb = _pack_cases(b, rb, i)
@@ -538,7 +528,7 @@ def test_rpdo_pack_viper_equals_plain():
 def _dmp_packets(n):
     # 1 + 28 bytes as the FIFO burst leaves them: quaternions across the magnitude window
     # (inside, on and outside its edges), components near the Q14 limit, and random bytes
-    rng = _Lcg(29)
+    rng = Lcg(29)
     r = bytearray(1 + IMU.PACKET_LEN)
     for i in range(n):
         kind = i % 4
@@ -721,7 +711,7 @@ def test_sd_put_gathers_what_the_two_maps_write():
     # in sd_put (viper and plain twin, nothing stored while _T_GO is 0) and hw.gather_log_plain
     from firmware import hw as HW
 
-    rng = _Lcg(5)
+    rng = Lcg(5)
     ring = bytearray(2 * S_BLOCK)
     for trial in range(50):
         meas, out = _log_src(rng, trial & 7)
@@ -761,7 +751,7 @@ def test_sd_put_viper_equals_plain_and_append():
     if K.sd_put is not None:
         puts.append(K.sd_put)
     for seed in (11, 12, 13):
-        rng = _Lcg(seed)
+        rng = Lcg(seed)
         devs = [RamBlockDev(180) for _ in puts]
         logs = [SD.SdLog(d, ring_blocks=4 + seed % 3, max_writes=1 + seed % 2) for d in devs]
         recs = [array("i", [0] * SD.N_FIELDS) for _ in puts]
