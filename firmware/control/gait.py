@@ -367,8 +367,9 @@ def build(values, plan):
     # Slope of the back hip's double stance line p1 -> p2 (Sec. 4.6 Stance Trajectory: "The
     # velocity is simply the slope of the line"), mdeg/s.
     s_back = (A2 - A1) * 1000.0 / t_ds
-    # Rate of the front (stance) hip at the end of double stance, mdeg/s (stance_start()).
-    s_front = (A1 - A4) * 1000.0 / (T - t_ds / 2.0)
+    # Rate of the front (stance) hip at the end of double stance, mdeg/s: the rate that takes it
+    # from rest at point 4 to point 5 in T_ds (stance_start()).
+    s_front = (A5 - A4) * 2000.0 / t_ds
     av = spline.solve_angle_velocity
     cz = spline.cubic_zero_vel
     traj = []  # (state, role or -1 for both, pieces)

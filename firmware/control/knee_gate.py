@@ -183,13 +183,17 @@ class KneeGate:
             else:
                 self.share_pm[leg] = 500
 
-    def feet_up(self, meas, plan):
-        """Bit leg set: that foot is LIFT_MM or more above the other one (the FSM's evidence
-        at the step ends, fsm.LIFT_WAIT_MS).  Tick-safe; evaluates the kinematics."""
+    def measure(self, meas, plan):
+        """evaluate() with the running plan's segment lengths (tick-safe)."""
         g = plan.gate_mm if plan is not None else None
         if g is not None:
             self.use(g)
         self.evaluate(meas)
+
+    def feet_up(self, meas, plan):
+        """Bit leg set: that foot is LIFT_MM or more above the other one (the FSM's evidence
+        at the step ends, fsm.LIFT_WAIT_MS).  Tick-safe; evaluates the kinematics."""
+        self.measure(meas, plan)
         up = 0
         if self.lift_mm[0] >= LIFT_MM:
             up = 1
@@ -237,10 +241,7 @@ class KneeGate:
                 kc |= bit
                 continue
             if not evaluated:
-                g = fsm.plan.gate_mm if fsm.plan is not None else None
-                if g is not None:
-                    self.use(g)
-                self.evaluate(meas)
+                self.measure(meas, fsm.plan)
                 evaluated = 1
             if not self.loaded(leg, LOADED_PM if s == F.DOUBLE_STANCE else SWING_LOADED_PM):
                 # no evidence of load (unloaded, or inconclusive: the bench showed the lever rule
