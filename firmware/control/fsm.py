@@ -65,6 +65,7 @@ _T_MAX = const(0x20000000)   # t_ms saturates here (6.2 days): stays a small int
 # of a double or single stance is due.
 LIFT_WAIT_MS = const(200)     # double stance -> single stance: the back foot must have lifted
 CONTACT_WAIT_MS = const(150)  # single stance -> double stance: the swing foot should be down
+START_WAIT_MS = const(1000)   # static split stance -> walking on: the back foot must have lifted
 _NO_STATE = const(255)
 
 # Per-state tables, one byte per state (bytes index to an int: no allocation).
@@ -132,6 +133,9 @@ class GaitFSM:
         self.releasing = 0            # ms since a start from static split stance let go of the
         #                               back knee (0 = not starting)
         self.foot_up = 0
+        self.starting = 0             # ms since a walk-on press in static split stance that
+        #                               waits for the back foot to lift (0 = not waiting)
+        self.start_timeouts = 0       # walk-on presses given up: the back foot stayed down
         self.lift_timeouts = 0        # double stances that ended in static split stance: no lift
         self.contact_timeouts = 0     # single stances that ended with the swing foot still up
         self.fault_reason = FAULT_NONE
@@ -248,6 +252,7 @@ class GaitFSM:
         self.waiting = 0
         self._kc_until = -1
         self.releasing = 0
+        self.starting = 0
         if s == FIRST_STEP or s == SINGLE_STANCE:
             self.steps += 1
         if s == STATIC_SPLIT_STANCE or s == FAULT:
@@ -256,6 +261,9 @@ class GaitFSM:
     def cancel_release(self):
         """A start from static split stance that must not go on (the supervisor refuses the
         walk meanwhile): stay in static split stance, the back knee commanded locked again."""
+        if self.starting:
+            self.starting = 0
+            self.refused += 1
         if self.releasing:
             self.releasing = 0
             self.refused += 1
@@ -370,12 +378,26 @@ class GaitFSM:
                 nxt = _FWD[s]
             elif back_edge and not fwd_edge:
                 nxt = _BACK[s]
+            if self.starting and nxt != _NO_STATE and nxt != SINGLE_STANCE:
+                self.starting = 0   # backward while waiting to walk on: nothing moved yet
             if self.releasing:
                 # a start from static split stance (below): the back knee is being let go;
                 # the swing starts once the clutch has had its unlock lead time
                 self.releasing += 1
                 if self.releasing > self.plan.unlock_lead_ms:
                     self._enter(SINGLE_STANCE, self.swing)
+            elif self.starting:
+                # a walk-on press waits for the back foot to lift (below); both knees locked
+                if (self.foot_up >> self.swing) & 1:
+                    self.starting = 0
+                    self.releasing = 1
+                    self._kc_until = -1
+                else:
+                    self.starting += 1
+                    if self.starting > START_WAIT_MS:
+                        self.starting = 0             # the leg kept the weight: no start
+                        self.start_timeouts += 1
+                        self.refused += 1
             elif nxt != _NO_STATE:
                 sw = self.swing
                 if nxt == FIRST_STEP:
@@ -387,9 +409,15 @@ class GaitFSM:
                     # static split stance"): the back leg rests unloaded, but a swing hip that
                     # flexes while its knee is still locked presses the straight leg into the
                     # floor and loads it just as the clutch lets go.  So the back knee is let go
-                    # first, in static split stance, and the swing starts unlock_lead_ms later.
-                    self.releasing = 1
-                    self._kc_until = -1
+                    # first, in static split stance, and the swing starts unlock_lead_ms later;
+                    # and only once the back foot is seen off the floor (the pilot leaning onto
+                    # the front leg), START_WAIT_MS at most: a static split stance can rest on
+                    # the back leg, and a knee let go there drops the pilot.
+                    if self.foot_evidence and not (self.foot_up >> sw) & 1:
+                        self.starting = 1
+                    else:
+                        self.releasing = 1
+                        self._kc_until = -1
                 else:
                     self._enter(nxt, sw)
         if self.t_ms >= self._kc_until or self.plan is not self._kc_plan:

@@ -201,6 +201,18 @@ class KneeGate:
             up |= 2
         return up
 
+    def legs_unloaded(self, meas, plan):
+        """Bit leg set: positive evidence that the leg carries (almost) nothing, its foot
+        LIFT_MM up or the lever rule's share at most SHARE_MAX_PM (a walk-on from static split
+        stance waits for it on the back leg, fsm.START_WAIT_MS).  Tick-safe; evaluates."""
+        self.measure(meas, plan)
+        up = 0
+        if self.unloaded(0):
+            up = 1
+        if self.unloaded(1):
+            up |= 2
+        return up
+
     def unloaded(self, leg):
         """Positive evidence that the leg carries (almost) nothing."""
         return self.lift_mm[leg] >= LIFT_MM or self.share_pm[leg] <= SHARE_MAX_PM
@@ -243,6 +255,20 @@ class KneeGate:
             if not evaluated:
                 self.measure(meas, fsm.plan)
                 evaluated = 1
+            if s == F.FIRST_STEP:
+                # out of standing both feet carry the pilot side by side, and the lever rule
+                # cannot tell them apart: only positive evidence lets go (the foot LIFT_MM up,
+                # as the hip flexes the straight leg).  Without it the knee stays locked and the
+                # plan's lock at peak flexion ends the wait: a straight-leg first step, which
+                # clears the floor because it starts beside the stance foot (docs/fsm.md
+                # "First step on foot evidence").  No trip: locked is the safe side here.
+                if self.lift_mm[leg] >= LIFT_MM:
+                    self.st[leg] = 2
+                else:
+                    kc |= bit
+                    self.held_ms += 1
+                    self.st[leg] = 1
+                continue
             if not self.loaded(leg, LOADED_PM if s == F.DOUBLE_STANCE else SWING_LOADED_PM):
                 # no evidence of load (unloaded, or inconclusive: the bench showed the lever rule
                 # reading 340-550 per mille on back legs whose feet carried 0-0.25 BW, the

@@ -347,7 +347,7 @@ class Loop:
             if s == F.FIRST_STEP or s == F.SINGLE_STANCE or s == F.DOUBLE_STANCE:
                 fsm.stop_request = 1
         fwd_edge = self._sup_gate(fwd_edge, fsm.state)
-        if fsm.releasing and (sup.block_walk or sup.stop):
+        if (fsm.releasing or fsm.starting) and (sup.block_walk or sup.stop):
             # a walk that is letting its back knee go (fsm.py) and that the supervisor would now
             # refuse: it does not start, and the knee locks again
             fsm.cancel_release()
@@ -362,6 +362,11 @@ class Loop:
                 # the step's end is due: which feet are in the air (fsm.LIFT_WAIT_MS); while
                 # the FSM waits, again every FEET_EVERY_MS (the knee encoders run at 200 Hz)
                 fsm.foot_up = self.gate.feet_up(meas, fsm.plan)
+        elif s == F.STATIC_SPLIT_STANCE and (fwd_edge or (fsm.starting
+                                                          and fsm.starting % FEET_EVERY_MS == 0)):
+            # a walk-on press waits for evidence that the back leg is unloaded: its foot up, or
+            # the lever rule's share (fsm.START_WAIT_MS; knee_gate.legs_unloaded)
+            fsm.foot_up = self.gate.legs_unloaded(meas, fsm.plan)
         self._fsm_step(fwd_edge, back_edge, fwd_held, fault)
         state = fsm.state
         if state == F.FAULT and fsm.changed:
@@ -395,8 +400,17 @@ class Loop:
                     ref[0] = self._blend(leg, ref[0])
                 ref[1] = 0
                 kd = 0
+            kp = plan.kp[k]
+            if fsm.starting:
+                # a walk-on press waits for the back foot (fsm.START_WAIT_MS): the set point is
+                # the end of a double stance, and the double stance's gains carry the weight onto
+                # the front leg there (the static hold's loose P lets the pilot rest on the back
+                # leg).  Static split roles: swing = back leg = double stance's stance role.
+                g = F.DOUBLE_STANCE * 2 + 1 - role
+                kp = plan.kp[g]
+                kd = plan.kd[g]
             pd[_IO_LEG] = leg
-            pd[_IO_KP] = plan.kp[k]
+            pd[_IO_KP] = kp
             pd[_IO_KD] = kd
             pd[_IO_REF] = ref[0]
             pd[_IO_VREF] = ref[1]

@@ -330,6 +330,7 @@ def _walking_rig_with_feet():
     f = rig.fsm
     f.foot_evidence = 1
     rig.run(DWELL_MS, 0)
+    f.foot_up = 1 << f.swing       # the pilot leans onto the front leg: the back foot is up
     rig.press_fwd()
     return rig, f
 
@@ -344,6 +345,8 @@ def _feet(f, t_state, lift_at_ms, down_at_ms):
         late = t_state - f.plan.duration_ms[SINGLE_STANCE]
         up = down_at_ms < 0 or late < down_at_ms
         return (1 << f.swing) if up else 0
+    if f.state == SSS:
+        return 1 << f.swing        # resting: the back foot is up
     return 0
 
 
@@ -439,6 +442,59 @@ def test_walking_on_from_static_split_stance_lets_the_back_knee_go_first():
     rig.tick(0, 0, 0, 1)
     assert f.state == FAULT and f.releasing == 0
     assert f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
+
+
+def _start_waiting_in_split_stance():
+    # foot evidence on, the back foot down: a forward press in static split stance waits
+    rig = Rig()
+    walk_to_split_stance(rig)
+    f = rig.fsm
+    f.foot_evidence = 1
+    rig.run(DWELL_MS, 0)
+    f.foot_up = 0
+    rig.tick(1, 0, 1, 0)
+    return rig, f
+
+
+def test_walking_on_from_static_split_stance_waits_for_the_back_foot():
+    # docs/fsm.md "Starting from static split stance": the back knee is let go only once the
+    # back foot is seen off the floor, START_WAIT_MS at most
+    rig, f = _start_waiting_in_split_stance()
+    back = f.swing
+    assert f.state == SSS and f.starting and not f.releasing
+    for _ in range(300):
+        rig.tick(0, 0, 1, 0)
+        assert f.state == SSS and f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
+    f.foot_up = 1 << back                      # the pilot has leaned onto the front leg
+    rig.tick(0, 0, 1, 0)
+    assert f.releasing and not f.starting and f.knee_cmd[back] == 0
+    rig.run(LEAD_MS + 1, 1)
+    assert f.state == SINGLE_STANCE and f.swing == back
+    # the back foot stays down: no start, counted, both knees locked
+    rig, f = _start_waiting_in_split_stance()
+    refused = f.refused
+    rig.run(F.START_WAIT_MS + 5, 1)
+    assert f.state == SSS and not f.starting and not f.releasing
+    assert f.start_timeouts == 1 and f.refused == refused + 1
+    assert f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
+    # the front foot being up says nothing about the back leg
+    rig, f = _start_waiting_in_split_stance()
+    f.foot_up = 1 << (1 - f.swing)
+    rig.run(F.START_WAIT_MS + 5, 1)
+    assert f.state == SSS and f.start_timeouts == 1
+    # backward while waiting: nothing moved yet, feet together as from a resting split stance
+    rig, f = _start_waiting_in_split_stance()
+    rig.run(50, 0)
+    rig.tick(0, 1, 0, 0)
+    assert f.state == FEET_TOGETHER and not f.starting
+    # the supervisor refuses the walk meanwhile: the wait ends, nothing starts
+    rig, f = _start_waiting_in_split_stance()
+    rig.run(50, 0)
+    f.cancel_release()
+    assert not f.starting
+    f.foot_up = 1 << f.swing
+    rig.run(2 * LEAD_MS, 0)
+    assert f.state == SSS and f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
 
 
 def test_backward_while_walking_stops_at_split_stance_only():

@@ -119,6 +119,45 @@ def test_a_lifted_foot_is_unloaded_evidence():
     assert g.lift_mm[0] >= G.LIFT_MM and out[L.O_KNEE_CMD] == 2
 
 
+def test_first_step_unlock_waits_for_the_foot_to_lift_and_never_trips():
+    # out of standing the feet are side by side: no lever evidence, both legs carry the pilot.
+    # The first step's unlock needs a lifted foot; without one the knee stays locked (the plan's
+    # lock at peak flexion ends the wait), with no trip.
+    g = _gate()
+    fsm = FakeFsm(F.FIRST_STEP, F.LEFT)
+    out = array("i", [0] * L.N_OUT)
+    lt, ls, foot = g.thigh_mm, g.shank_mm, g.foot_mm
+    for ms in range(3 * G.WAIT_MAX_MS):
+        hip = ms * 20                              # the straight swing leg flexes 0 -> 6 deg
+        lift = _lowest_z(0.0, 0, lt, ls, foot) - _lowest_z(hip / 1000, 0, lt, ls, foot)
+        out[L.O_KNEE_CMD] = 2                      # the FSM: left unlocked
+        g.apply(out, _meas(hip, 0), fsm)
+        if lift < G.LIFT_MM - 1:                   # the independent geometry: heel still down
+            assert out[L.O_KNEE_CMD] == 3, (ms, lift)
+    assert g.expired == 0 and g.timeouts == 0
+    out[L.O_KNEE_CMD] = 2
+    g.apply(out, _meas(15000, 0), fsm)             # flexed 15 deg: the heel is up
+    assert out[L.O_KNEE_CMD] == 2
+    out[L.O_KNEE_CMD] = 2
+    g.apply(out, _meas(0, 0), fsm)                 # released once: stays released this state
+    assert out[L.O_KNEE_CMD] == 2
+
+
+def test_legs_unloaded_is_positive_evidence_only():
+    # the walk-on from static split stance waits for it (fsm.START_WAIT_MS): a foot in the air,
+    # or the lever rule's share at most SHARE_MAX_PM; a loaded or inconclusive leg is not set
+    g = _gate()
+    over_front = _both_down(g, 5.0, 15000)          # both feet down, trunk over the front foot
+    bits = g.legs_unloaded(over_front, None)
+    assert g.share_pm[1] <= G.SHARE_MAX_PM and bits == 2, (g.share_pm[0], g.share_pm[1], bits)
+    over_back = _both_down(g, 20.0, -15000)         # trunk far back over the back (right) foot
+    bits = g.legs_unloaded(over_back, None)
+    assert g.share_pm[1] > G.SHARE_MAX_PM and not bits & 2
+    hanging = _meas(-5000, -5000, 0, 40000)         # right knee flexed 40 deg: foot in the air
+    bits = g.legs_unloaded(hanging, None)
+    assert g.lift_mm[1] >= G.LIFT_MM and bits == 2
+
+
 def test_swing_unlock_on_a_leg_that_keeps_the_weight_trips_after_the_wait():
     g = _gate()
     fsm = FakeFsm(F.SINGLE_STANCE, F.LEFT)         # left = swing, but it carries the weight
