@@ -14,6 +14,8 @@ import math
 import os
 import sys
 
+import numpy as np
+
 from firmware import params as P
 from host_tools import paramfile
 from host_tools.errors import UsageError, progress
@@ -71,6 +73,17 @@ def _summary(r):
             "pilot_effort_rms_nm": round(r["pilot_rms_nm"], 2),
             "crutch_impulse_bw_s_per_step": round(r["crutch_impulse_bw_s"], 4),
             "toe_clearance_m": round(r["ss"]["toe_clearance_m"], 4),
+            "heel_strike": {"foot_mm": round(r["ss"]["strike_foot_mm"], 2),
+                            "heel_speed_m_s": round(r["ss"]["strike_speed_m_s"], 3)},
+            "double_stance": {"back_toe_lift_end_mm": round(r["ds"]["back_toe_lift_end_mm"], 2),
+                              "back_toe_min_mm": round(r["ds"]["back_toe_min_mm"], 2),
+                              "front_heel_force_peak_bw": round(float(
+                                  np.max(r["ds"]["heel_force"][:, 1])) / r["bw_n"], 3),
+                              "front_knee_clutch_peak_nm": round(float(
+                                  np.max(np.abs(r["ds"]["clutch_tau"][:, 0]))), 1),
+                              "front_shank_deg": [round(x, 2) for x in
+                                                  r["ds"]["front_shank_deg"]]},
+            "point5_deg": round(r["plan"].nodes[8 + 1] / 1000.0, 3),
             "phases": _phase_report(r)}
 
 
@@ -131,9 +144,11 @@ def cmd_optimize(args):
     o = report["optimised"]
     if o:
         for name, ph in o["phases"].items():
-            say("  %-14s hip peak swing %.1f / stance %.1f N m, RMS %.1f / %.1f N m"
-                % (name, ph["hip_peak_nm"]["swing"], ph["hip_peak_nm"]["stance"],
-                   ph["hip_rms_nm"]["swing"], ph["hip_rms_nm"]["stance"]))
+            roles = list(ph["hip_peak_nm"])
+            say("  %-14s hip peak %s %.1f / %s %.1f N m, RMS %.1f / %.1f N m"
+                % (name, roles[0], ph["hip_peak_nm"][roles[0]], roles[1],
+                   ph["hip_peak_nm"][roles[1]], ph["hip_rms_nm"][roles[0]],
+                   ph["hip_rms_nm"][roles[1]]))
     say("  margins: " + ", ".join("%s %+.3g" % kv for kv in report["margins"].items()))
     if not converged:
         why = problems[0] if problems else ("constraints not met" if not sol["feasible"]

@@ -1,33 +1,38 @@
 """The whole walking cycle in the firmware's own parameters: optimise what the device will run.
 
 The decision variables are parameters of the device's table (firmware/params.py, Table 4.2
-ranges): max_hip_flexion_deg, max_hip_extension_deg, time_to_max_flexion_pct,
-torso_angle_deg, front_ankle_flexion_deg (double_stance_pct is kept, see DECISION).  The pilot (height, mass,
-segment lengths), the step time and the step length are given.  For a candidate set the device's
-own generator (firmware/control/gait.build) makes the hip splines of single stance and double
-stance exactly as the board will (the quantised coefficient bank), and this module asks what
-those hip trajectories cost on the seed's 5-link model (model.py):
+ranges): max_hip_flexion_deg, max_hip_extension_deg, time_to_max_flexion_pct, torso_angle_deg,
+front_ankle_flexion_deg (double_stance_pct is kept, and stance_start_deg no longer shapes the walk:
+see DECISION).  The pilot (height, mass, segment lengths), the step time and the step length are
+given.  For a candidate set the device's own generator (firmware/control/gait.build) makes the hip
+splines of single stance and double stance exactly as the board will (the quantised coefficient
+bank; point 5 from gait.stance_start), and this module asks what those hip trajectories cost on
+the seed's 5-link model (model.py), with the feet of the plan's geometry (anthro_of):
 
 * single stance (Sec. 4.6, Table 4.5): torso held at torso_angle by the pilot, stance knee locked,
   swing knee passive until the clutch locks at peak hip flexion (locked = no flexion; extension
   free; straight is a hard stop), simulated; the stance foot rolls from its heel (shank leaning
   back) to its toe (leaning forward): heel-pivot or toe-pivot model by the shank angle;
-* double stance phase 1 (the firmware's double stance state): back foot on its toe, back knee
-  locked, front heel pinned (closed chain, no slip), front knee free; the two hip splines and the
-  closed chain fix the torso and the front knee (solved per instant);
-* inverse dynamics at every 4 ms: hip torques, the pilot's torque on the torso coordinate (trunk
-  and crutches together, Sec. 5.2's "torque input at the torso"), constraint forces.
+* double stance (the firmware's since issue 14, docs/gait.md §13): both knees locked, the front
+  leg the stance leg from heel strike on, a straight inverted pendulum over its pinned heel; the
+  torso held at torso_angle by the pilot; the two hip splines then fix every coordinate and the
+  straight back leg swings with its hip: its toe leaves the floor (with both knees straight and
+  both feet down the chain has no freedom);
+* inverse dynamics at every 4 ms: hip torques, the pilot's trunk torque and crutch force, the
+  locked clutches' torques, and (double stance) the front heel's ground force from Newton.
 
 Cost: mean square hip torque over the cycle + pilot_weight x mean square pilot effort (Eq. 5.1
 per unit time, the seed's second case: "minimizes both the input from the pilot and the
-device").  Constraints (COBYLA inequalities, all scaled to O(1)): hip peak <= 152 N m and RMS <=
-41.9 N m (the drive, DESIGN.md) minus margins; swing toe and heel >= 2 cm above the floor in mid
-swing; the swing knee straight at heel strike (it locks there); the torso at the end of double
-stance back at torso_angle within 5 deg (continuity into single stance, which holds it there:
-the closed chain and the device's splines agree); the front heel's ground force inside the
-friction cone (no slip, mu = the bench floor's 0.9) and pushing; the pilot's RMS effort and
-crutch impulse no more than the starting set's (or --pilot-rms-max).  Joint ranges: the decision bounds are Table 4.2's
-rows, and gait.build refuses nodes beyond the hip hard stops.
+device").  Constraints (COBYLA inequalities, all scaled to O(1), Problem.margins): hip peak <= 152
+N m and RMS <= 41.9 N m (the drive, DESIGN.md) minus margins; swing toe and heel >= 2 cm above the
+floor in mid swing; the swing knee straight at heel strike (it locks there); continuity at heel
+strike: the swing foot on the floor (within the knee gate's LIFT_MM) where double stance pins it,
+and its heel no faster than the starting set's (the velocity the contact switch takes away);
+double stance: the back foot never below the floor and LIFT_MM + 3 mm up at the end (the knee
+gate's evidence that lets single stance start, fsm.LIFT_WAIT_MS); the front heel's ground force
+inside the friction cone (no slip, mu = the bench floor's 0.9) and pushing; the pilot's RMS effort
+and crutch impulse no more than the starting set's (or --pilot-rms-max).  Joint ranges: the
+decision bounds are Table 4.2's rows, and gait.build refuses nodes beyond the hip hard stops.
 """
 import math
 import time
@@ -37,6 +42,7 @@ from scipy.optimize import minimize
 
 from firmware import params as P
 from firmware.control import gait as G
+from firmware.control import knee_gate as KG
 from firmware.control import spline as SP
 from firmware.control.fsm import DOUBLE_STANCE, SINGLE_STANCE
 from hil_bench.plant import anthropometry as ANTH
@@ -46,7 +52,11 @@ HIP_PEAK_NM = 152.0        # drive peak (DESIGN.md, seed Ch. 2)
 HIP_CONTINUOUS_NM = 41.9   # drive continuous
 TOE_CLEARANCE_M = 0.02     # issue 15 / seed Sec. 5.3 "toe clearance"
 FLOOR_MU = 0.9             # hil_bench/plant/mujoco_model.py FLOOR_FRICTION
-TORSO_CONTINUITY_DEG = 5.0
+# double stance (docs/gait.md §13): the back foot must be this far up at its end for the knee
+# gate's evidence (knee_gate.LIFT_MM, with the 3 mm margin of the firmware's own kinematics test,
+# tests/host/test_gait_kinematics.py), and never below the floor by more than the plan's rounding
+BACK_TOE_LIFT_MM = KG.LIFT_MM + 3.0
+BACK_TOE_FLOOR_TOL_MM = 0.5
 KNEE_AT_STRIKE_DEG = 2.0
 DT_MS = 4
 SWING_WINDOW = (0.25, 0.75)  # part of single stance where the toe must clear the floor
@@ -55,16 +65,19 @@ SWING_WINDOW = (0.25, 0.75)  # part of single stance where the toe must clear th
 # clutch's unlock and relock (docs/bench.md; the table default 20 % of 1.2 s is the shortest
 # that does), which this model has no clutch timing for.  A first proof run that let it drop to
 # 18 % gave loaded-knee unlocks on the bench (docs/optimal_gaits.md).
-# (stance_start_deg is not one: since issue 14 the firmware derives point 5, docs/gait.md §13)
+# stance_start_deg is not one either: since issue 14 the firmware derives point 5
+# (gait.stance_start, docs/gait.md §13) and the stored value changes nothing (a test checks it).
 DECISION = (P.P_MAX_HIP_FLEXION_DEG, P.P_MAX_HIP_EXTENSION_DEG,
             P.P_TIME_TO_MAX_FLEXION_PCT, P.P_TORSO_ANGLE_DEG, P.P_FRONT_ANKLE_FLEXION_DEG)
 DEG = math.pi / 180.0
 # Who supplies the generalized force the motion needs: the two hip drives, the pilot's trunk
 # torque and the pilot's crutch force at the shoulders (x, y), shared by least weighted norm
 # (a crutch newton weighs like a newton-metre at CRUTCH_LEVER_M).  The lever is a calibration:
-# with 3 m the model's hip torque RMS of the default set (43 N m for the 1.75 m / 80.7 kg pilot)
-# matches what the bench measures for that set (40 N m, docs/optimal_gaits.md "Model").
-CRUTCH_LEVER_M = 3.5
+# with 1.4 m the model's hip torque RMS of the default set (42.1 N m for the 1.75 m / 80.7 kg
+# pilot, locked double stance) matches what the bench measures for that set on this tree (42.2
+# N m, hil_bench run, default scenario; docs/optimal_gaits.md "Who pushes").  It was 3.5 m for
+# the free-knee double stance before issue 14.
+CRUTCH_LEVER_M = 1.4
 INPUTS = ("sw_hip", "st_hip", "torso", "crutch_x", "crutch_y")
 WEIGHTS = (1.0, 1.0, 1.0, CRUTCH_LEVER_M, CRUTCH_LEVER_M)
 CRUTCH_CONE = math.tan(math.radians(30.0))  # PilotModel: a crutch leans at most 30 deg
@@ -91,13 +104,18 @@ def pilot_values(height_m, mass_kg, step_length_m=None, step_time_s=None, base=N
     return v
 
 
-def anthro_of(values):
-    """The bench's pilot + device model for a parameter set (same rule as hil_bench.bench)."""
+def anthro_of(values, heel_offset_m=0.0):
+    """The bench's pilot + device model for a parameter set (same rule as hil_bench.bench), with
+    the feet of the plan's geometry by default: heel under the shank axis, toe foot_length ahead
+    (Appendix A/C, gait.heel_strike), where the bench's feet have the heel 5 cm behind the axis
+    (anthropometry.heel_offset_m; docs/optimal_gaits.md "Feet").  Masses and lengths are the
+    bench's either way."""
     val = lambda pid: P.to_value(pid, values[pid])
     return ANTH.from_height_mass(val(P.P_PILOT_HEIGHT_M), val(P.P_PILOT_MASS_KG),
                                  thigh_length_m=val(P.P_THIGH_LENGTH_M),
                                  shank_length_m=val(P.P_SHANK_LENGTH_M),
-                                 foot_length_m=val(P.P_FOOT_LENGTH_M))
+                                 foot_length_m=val(P.P_FOOT_LENGTH_M),
+                                 heel_offset_m=heel_offset_m)
 
 
 def spline_samples(plan, state, role, ts_ms):
@@ -140,6 +158,8 @@ class CycleModel:
     def __init__(self, values, pilot_weight=0.1):
         self.base = list(values)
         self.anthro = anthro_of(values)
+        real = anthro_of(values, heel_offset_m=ANTH.Anthropometry.heel_offset_m)
+        self.foot_toe_m, self.foot_heel_m = real.toe_ahead_of_ankle_m, real.heel_offset_m
         self.heel = MD.heel_pivot(self.anthro)
         self.toe = MD.ToePivotFiveLink(self.anthro)
         self.pilot_weight = float(pilot_weight)
@@ -194,75 +214,73 @@ class CycleModel:
         for i in range(n):
             if lo * t_ss <= ts[i] <= hi * t_ss:
                 m = self._stance_model(torso - Q[i, MD.ST_HIP])
-                sole, toe = MD.swing_foot(m, Q[i])
-                heel = MD.swing_heel(m, Q[i])
-                clear.append(min(toe[1], heel[1], sole[1]))
+                # the foot that can scuff is the bench's (toe and heel about the ankle)
+                clear.append(MD.swing_lowest(m, Q[i], self.foot_toe_m, self.foot_heel_m)[1])
         m_end = self._stance_model(torso - Q[-1, MD.ST_HIP])
+        v_end = MD.swing_foot(m_end, Q[-1], dQ[-1])[2]
         return {"t_ms": ts, "q": Q, "dq": dQ, "hip_tau": tau[:, :2], "pilot_tau": tau[:, 2],
-                "crutch": tau[:, 3:5], "clutch_tau": tau[:, 5], "toe_clearance_m": float(min(clear)) if clear else 0.0,
+                "crutch": tau[:, 3:5], "clutch_tau": tau[:, 5],
+                "toe_clearance_m": float(min(clear)) if clear else 0.0,
                 "knee_at_strike_deg": float(Q[-1, MD.SW_KNEE] / DEG),
-                "heel_height_at_strike_m": float(MD.swing_foot(m_end, Q[-1])[0][1])}
+                # heel strike: where the swing foot's lowest point is at the end of single
+                # stance (double stance pins it on the floor: continuity) and how fast the heel
+                # moves then (the velocity the contact switch takes away: the impact)
+                "strike_foot_mm": float(MD.swing_lowest(m_end, Q[-1])[1] * 1000.0),
+                "strike_speed_m_s": float(np.linalg.norm(v_end))}
 
-    # -- double stance phase 1 ---------------------------------------------------------------
-    def double_stance(self, plan, torso0):
+    # -- double stance (both knees locked, docs/gait.md §13) ----------------------------------
+    def double_stance(self, plan, torso):
+        """The firmware's double stance since issue 14: both knees locked, the front leg the
+        stance leg from heel strike on.  The front foot is the pivot (heel pinned, no slip; the
+        same heel-or-toe rule as single stance, by the front shank's lean), the torso is held at
+        torso_angle by the pilot, the front hip follows the plan's role-0 spline (point 4 -> point
+        5), the back hip its role-1 spline (point 1 -> point 2).  That fixes every coordinate: the
+        straight back leg swings with the back hip and its toe leaves the floor (with both knees
+        straight and both feet down the chain would have no freedom).  The back foot's lowest
+        point must stay at or above the floor (a unilateral contact that never acts: margin
+        back_toe_floor_mm) and be LIFT_MM + 3 mm up at the end (the knee gate's evidence for
+        single stance, fsm.LIFT_WAIT_MS).  The front heel's ground force comes from the whole
+        body's momentum rate (Newton), the two knees' clutch torques from the lock rows."""
         t_ds = plan.duration_ms[DOUBLE_STANCE]
         ts = np.arange(0, t_ds + 1e-9, DT_MS, dtype=float)
         if ts[-1] < t_ds:
             ts = np.append(ts, t_ds)
-        back, dback, ddback = spline_samples(plan, DOUBLE_STANCE, 1, ts)
         front, dfront, ddfront = spline_samples(plan, DOUBLE_STANCE, 0, ts)
-        m = self.toe
-        q0 = np.array([torso0, back[0], 0.0, front[0], 0.0])
-        sole0 = MD.swing_foot(m, q0)[0]
-        target = np.array([sole0[0], 0.0])
+        back, dback, ddback = spline_samples(plan, DOUBLE_STANCE, 1, ts)
         n = len(ts)
         Q = np.zeros((n, 5))
-        Q[:, MD.TORSO] = torso0
-        Q[:, MD.ST_HIP] = back
-        Q[:, MD.SW_HIP] = front
-        free = [MD.TORSO, MD.SW_KNEE]
-        for _ in range(30):   # Newton on the closed chain, all instants at once
-            th = MD.to_abs(m, Q)
-            s, c = np.sin(th), np.cos(th)
-            l = m.l
-            x = l[0] * s[:, 0] + l[1] * s[:, 1] + l[3] * s[:, 3] + l[4] * s[:, 4]
-            y = l[0] * c[:, 0] + l[1] * c[:, 1] - l[3] * c[:, 3] - l[4] * c[:, 4]
-            r = np.stack([x - target[0], y - target[1]], axis=1)
-            if np.max(np.abs(r)) < 1e-10:
-                break
-            J = MD.batched_heel_jacobian(m, Q)[:, :, free]
-            Q[:, free] -= np.linalg.solve(J, r[:, :, None])[:, :, 0]
-        else:
-            raise Infeasible("double stance: the closed chain has no solution for these hips")
-        Jall = MD.batched_heel_jacobian(m, Q)
-        Jf, Jh = Jall[:, :, free], Jall[:, :, [MD.ST_HIP, MD.SW_HIP]]
         dQ = np.zeros((n, 5))
-        dQ[:, MD.ST_HIP], dQ[:, MD.SW_HIP] = dback, dfront
-        dQ[:, free] = -np.linalg.solve(Jf, np.einsum("nij,nj->ni", Jh, dQ[:, [1, 3]])[:, :, None])[:, :, 0]
-        th = MD.to_abs(m, Q)
-        dth = dQ @ MD.M.T
-        s, c = np.sin(th), np.cos(th)
-        l = m.l
-        w2 = dth ** 2
-        jd = np.stack([-(l[0] * s[:, 0] * w2[:, 0] + l[1] * s[:, 1] * w2[:, 1]
-                         + l[3] * s[:, 3] * w2[:, 3] + l[4] * s[:, 4] * w2[:, 4]),
-                       (-l[0] * c[:, 0] * w2[:, 0] - l[1] * c[:, 1] * w2[:, 1]
-                        + l[3] * c[:, 3] * w2[:, 3] + l[4] * c[:, 4] * w2[:, 4])], axis=1)
         ddQ = np.zeros((n, 5))
-        ddQ[:, MD.ST_HIP], ddQ[:, MD.SW_HIP] = ddback, ddfront
-        rhs = -np.einsum("nij,nj->ni", Jh, ddQ[:, [1, 3]]) - jd
-        ddQ[:, free] = np.linalg.solve(Jf, rhs[:, :, None])[:, :, 0]
-        tau, lam, res = MD.batched_inverse_dynamics(m, "ds1", Q, dQ, ddQ, INPUTS, "tau_min",
-                                                    WEIGHTS)
-        fx, fy = lam[:, 0], lam[:, 1]
-        return {"t_ms": ts, "q": Q, "dq": dQ, "hip_tau": tau[:, :2], "pilot_tau": tau[:, 2],
-                "crutch": tau[:, 3:5], "heel_force": np.stack([fx, fy], axis=1),
+        Q[:, MD.TORSO] = torso
+        Q[:, MD.ST_HIP], dQ[:, MD.ST_HIP], ddQ[:, MD.ST_HIP] = front, dfront, ddfront
+        Q[:, MD.SW_HIP], dQ[:, MD.SW_HIP], ddQ[:, MD.SW_HIP] = back, dback, ddback
+        heelm = (torso - front) < 0.0
+        tau = np.zeros((n, 5))
+        clutch = np.zeros((n, 2))
+        force = np.zeros((n, 2))
+        res = np.zeros(n)
+        low = np.zeros(n)
+        for mask, m in ((heelm, self.heel), (~heelm, self.toe)):
+            if not mask.any():
+                continue
+            t_, lam, r_ = MD.batched_inverse_dynamics(m, "ss2", Q[mask], dQ[mask], ddQ[mask],
+                                                      INPUTS, "tau_min", WEIGHTS)
+            tau[mask], clutch[mask], res[mask] = t_, lam, r_
+            force[mask] = MD.batched_pivot_force(m, Q[mask], dQ[mask], ddQ[mask], t_[:, 3:5])
+            low[mask] = [MD.swing_lowest(m, q)[1] for q in Q[mask]]
+        fx, fy = force[:, 0], force[:, 1]
+        # plan roles: 0 = front (the swing role of the plan), 1 = back
+        return {"t_ms": ts, "q": Q, "dq": dQ, "ddq": ddQ, "hip_tau": tau[:, [1, 0]],
+                "pilot_tau": tau[:, 2], "crutch": tau[:, 3:5],
+                "clutch_tau": clutch, "heel_force": force,
+                "pivot": np.where(heelm, "heel", "toe"),
                 "no_slip_margin_bw": float(np.min(FLOOR_MU * fy - np.abs(fx)) / self.bw),
-                "torso_end_deg": float(Q[-1, MD.TORSO] / DEG),
-                "torso_range_deg": (float(Q[:, MD.TORSO].min() / DEG),
-                                    float(Q[:, MD.TORSO].max() / DEG)),
-                "front_knee_end_deg": float(Q[-1, MD.SW_KNEE] / DEG),
-                "residual_max": float(res.max()), "step_length_m": float(target[0])}
+                "back_toe_mm": low * 1000.0,
+                "back_toe_lift_end_mm": float(low[-1] * 1000.0),
+                "back_toe_min_mm": float(low.min() * 1000.0),
+                "front_shank_deg": (float((torso - front).min() / DEG),
+                                    float((torso - front).max() / DEG)),
+                "residual_max": float(res.max())}
 
     # -- one candidate -------------------------------------------------------------------------
     def evaluate(self, values):
@@ -288,20 +306,21 @@ class CycleModel:
         crutch_impulse = sum(float(np.trapezoid(np.maximum(ph["crutch"][:, 1], 0.0),
                                                 ph["t_ms"] / 1000.0)) for ph in (ss, ds))
         phases = {}
-        for name, ph in (("single_stance", ss), ("double_stance", ds)):
+        # hip columns in the plan's roles: swing/stance in single stance, front/back in double
+        for name, ph, roles in (("single_stance", ss, ("swing", "stance")),
+                                ("double_stance", ds, ("front", "back"))):
             dur = ph["t_ms"][-1] / 1000.0
             ht = ph["hip_tau"]
             phases[name] = {
                 "duration_s": dur,
-                "hip_peak_nm": {"swing": float(np.max(np.abs(ht[:, 0]))),
-                                "stance": float(np.max(np.abs(ht[:, 1])))},
-                "hip_rms_nm": {"swing": float(np.sqrt(np.trapezoid(ht[:, 0] ** 2, ph["t_ms"] / 1000) / dur)),
-                               "stance": float(np.sqrt(np.trapezoid(ht[:, 1] ** 2, ph["t_ms"] / 1000) / dur))},
+                "hip_peak_nm": {r: float(np.max(np.abs(ht[:, j]))) for j, r in enumerate(roles)},
+                "hip_rms_nm": {r: float(np.sqrt(np.trapezoid(ht[:, j] ** 2, ph["t_ms"] / 1000)
+                                                / dur)) for j, r in enumerate(roles)},
                 "pilot_peak_nm": float(np.max(np.abs(ph["pilot_tau"]))),
                 "pilot_rms_nm": float(np.sqrt(np.trapezoid(ph["pilot_tau"] ** 2, ph["t_ms"] / 1000) / dur)),
             }
         peak = max(max(p["hip_peak_nm"].values()) for p in phases.values())
-        return {"plan": plan, "ss": ss, "ds": ds, "phases": phases, "step_s": T,
+        return {"plan": plan, "ss": ss, "ds": ds, "phases": phases, "step_s": T, "bw_n": self.bw,
                 "hip_rms_nm": math.sqrt(hip_ms), "hip_peak_nm": peak,
                 "pilot_rms_nm": math.sqrt(pilot_ms),
                 "crutch_impulse_bw_s": crutch_impulse / self.bw,
@@ -327,6 +346,8 @@ class Problem:
             pilot_rms_max_nm = self.baseline["pilot_rms_nm"] if self.baseline else 1e9
         self.pilot_rms_max = float(pilot_rms_max_nm)
         self.crutch_max = self.baseline["crutch_impulse_bw_s"] if self.baseline else 1e9
+        self.strike_speed_max = (self.baseline["ss"]["strike_speed_m_s"] if self.baseline
+                                 else 1e9)
         self._cache = {}
         self.evaluations = 0
 
@@ -365,16 +386,26 @@ class Problem:
             "hip_rms_nm": HIP_CONTINUOUS_NM - self.torque_margin - r["hip_rms_nm"],
             "toe_clearance_m": r["ss"]["toe_clearance_m"] - TOE_CLEARANCE_M - self.clearance_margin,
             "knee_straight_at_strike_deg": KNEE_AT_STRIKE_DEG - abs(r["ss"]["knee_at_strike_deg"]),
-            "torso_continuity_deg": TORSO_CONTINUITY_DEG - abs(
-                r["ds"]["torso_end_deg"] - r["ss"]["q"][0, MD.TORSO] / DEG),
+            # continuity at heel strike: the swing foot is down (the knee gate would not see it
+            # lifted) where double stance pins it
+            "heel_strike_contact_mm": KG.LIFT_MM - abs(r["ss"]["strike_foot_mm"]),
+            # double stance: the back foot never below the floor (the chain stays open) ...
+            "back_toe_floor_mm": r["ds"]["back_toe_min_mm"] + BACK_TOE_FLOOR_TOL_MM,
+            # ... and lifted enough at its end for the gate to let single stance start
+            "back_toe_lift_mm": r["ds"]["back_toe_lift_end_mm"] - BACK_TOE_LIFT_MM,
             "heel_no_slip_bw": r["ds"]["no_slip_margin_bw"],
+            # ... and in velocity: the heel's speed at the end of single stance is what the
+            # contact switch takes away (the model has no impact dynamics): no faster than the
+            # starting set's
+            "heel_strike_speed_m_s": self.strike_speed_max - r["ss"]["strike_speed_m_s"],
             "pilot_rms_nm": self.pilot_rms_max - r["pilot_rms_nm"],
             "crutch_impulse_bw_s": self.crutch_max - r["crutch_impulse_bw_s"],
         }
 
     SCALE = {"hip_peak_nm": 0.1, "hip_rms_nm": 0.1, "toe_clearance_m": 100.0,
-             "knee_straight_at_strike_deg": 1.0, "torso_continuity_deg": 1.0,
-             "heel_no_slip_bw": 10.0, "pilot_rms_nm": 0.1, "crutch_impulse_bw_s": 10.0}
+             "knee_straight_at_strike_deg": 1.0, "heel_strike_contact_mm": 0.2,
+             "back_toe_floor_mm": 0.2, "back_toe_lift_mm": 0.2,
+             "heel_no_slip_bw": 10.0, "heel_strike_speed_m_s": 10.0, "pilot_rms_nm": 0.1, "crutch_impulse_bw_s": 10.0}
 
     def constraints(self, z):
         m = self.margins(self._eval(z))

@@ -360,6 +360,44 @@ def batched_shoulder_jacobian(model, q):
     return J @ M
 
 
+def batched_momentum_rate(model, q, dq, ddq):
+    """d/dt of the whole body's linear momentum (n, 2) for medical q, dq, ddq (n, 5): each link's
+    direction enters the mass-weighted CoM sum with the coefficient of its gravity term
+    (g_k / g of Appendix B: links 1-3 point up from the pivot, 4-5 down from the hip)."""
+    th = to_abs(model, q)
+    dth = dq @ M.T
+    ddth = ddq @ M.T
+    C = np.array([model.g1, model.g2, model.g3, model.g4, model.g5]) / model.g
+    s, c = np.sin(th), np.cos(th)
+    w2 = dth ** 2
+    ax = (C * (c * ddth - s * w2)).sum(axis=1)
+    up = np.array([1.0, 1.0, 1.0, -1.0, -1.0])  # y of a link's direction: +cos up, -cos down
+    ay = (C * up * (-s * ddth - c * w2)).sum(axis=1)
+    return np.stack([ax, ay], axis=1)
+
+
+def batched_pivot_force(model, q, dq, ddq, crutch):
+    """Ground force on the stance pivot (n, 2), N: Newton for the whole body, with the pilot's
+    crutch force at the shoulder (n, 2) the only other external force besides gravity (torques
+    on the torso are internal to this balance)."""
+    mg = float(np.sum(model.m)) * model.g
+    return batched_momentum_rate(model, q, dq, ddq) + np.array([0.0, mg]) - crutch
+
+
+def swing_lowest(model, q, toe_m=None, heel_m=None):
+    """Lowest point (x, y) of the swing foot (its sole point under the shank, its toe, its
+    heel): the foot's contact candidate with the floor, y = 0 at the stance pivot.  The foot is
+    at right angles to the shank, its toe toe_m ahead of and its heel heel_m behind the shank's
+    end (default: the model's anthropometry)."""
+    a = model.anthro
+    toe_m = a.foot_length_m - a.heel_offset_m if toe_m is None else toe_m
+    heel_m = a.heel_offset_m if heel_m is None else heel_m
+    th = to_abs(model, q)
+    sole = model.points(th)["foot_sw"]
+    perp = np.array([math.cos(th[4]), math.sin(th[4])])
+    return min((sole, sole + toe_m * perp, sole - heel_m * perp), key=lambda p: p[1])
+
+
 def batched_inverse_dynamics(model, phase, q, dq, ddq, inputs, method="min_norm",
                              weights=None):
     """inverse_dynamics for n instants at once (min_norm and tau_min); returns tau (n,k),

@@ -152,18 +152,105 @@ def test_transcription_is_the_euler_step_of_the_constrained_forward_dynamics():
     assert np.max(np.abs(Q[:, MD.ST_KNEE])) < 1e-12  # the back knee stays locked
 
 
-def test_cycle_double_stance_is_a_closed_chain_with_the_devices_hips():
-    v = C.pilot_values(1.75, 80.7)
-    cm = C.CycleModel(v)
-    r = cm.evaluate(v)
-    ds = r["ds"]
-    m = cm.toe
+def _ds(values):
+    cm = C.CycleModel(values)
+    r = cm.evaluate(values)
+    return cm, r, r["ds"]
+
+
+@pytest.mark.parametrize("pilot", [(1.75, 80.7), (1.52, 52.0), (1.88, 118.0)])
+def test_cycle_double_stance_is_the_firmwares_locked_phase(pilot):
+    """docs/gait.md s.13: both knees straight, the front heel the pivot, the device's hips; the
+    back toe rises off the floor as the firmware's own heel-height formula (gait.heel_height, an
+    independent forward kinematics with the back toe pinned) says for the same angles."""
+    from firmware.control import gait as G
+    v = C.pilot_values(*pilot)
+    cm, r, ds = _ds(v)
+    q = ds["q"]
+    assert np.all(q[:, MD.ST_KNEE] == 0.0) and np.all(q[:, MD.SW_KNEE] == 0.0)
+    assert np.all(ds["pivot"] == "heel")        # the front shank leans back all through
+    assert ds["residual_max"] < 1e-8            # the inputs carry the whole motion
+    plan = r["plan"]
+    # the device's hips: front from point 4 to point 5 (stance_start), back from point 1 to 2
+    nd = plan.nodes
+    assert math.degrees(q[0, MD.ST_HIP]) == pytest.approx(nd[1 + 2 * 3] / 1000.0, abs=0.01)
+    assert math.degrees(q[-1, MD.ST_HIP]) == pytest.approx(nd[1 + 2 * 4] / 1000.0, abs=0.01)
+    assert math.degrees(q[0, MD.SW_HIP]) == pytest.approx(nd[1] / 1000.0, abs=0.01)
+    assert math.degrees(q[-1, MD.SW_HIP]) == pytest.approx(nd[1 + 2] / 1000.0, abs=0.01)
+    foot, shank, thigh = G.segment_lengths(v)
+    torso = math.degrees(q[0, MD.TORSO])
     for i in range(0, len(ds["t_ms"]), 5):
-        sole = MD.swing_foot(m, ds["q"][i])[0]
-        assert sole == pytest.approx([ds["step_length_m"], 0.0], abs=1e-9)
-    # the device's hips: the back hip of the plan at the end of double stance is point 2
-    assert math.degrees(ds["q"][-1, MD.ST_HIP]) == pytest.approx(
-        r["plan"].nodes[1 + 2] / 1000.0, abs=0.01)
+        ref = -1000.0 * G.heel_height(math.degrees(q[i, MD.SW_HIP]), math.degrees(q[i, MD.ST_HIP]),
+                                      torso, foot, shank, thigh)
+        assert ds["back_toe_mm"][i] == pytest.approx(ref, abs=0.05)
+    assert abs(ds["back_toe_mm"][0]) < 0.5             # heel strike: the triangle closes
+    assert ds["back_toe_lift_end_mm"] >= C.BACK_TOE_LIFT_MM   # the knee gate's evidence
+    assert np.all(np.diff(ds["back_toe_mm"]) >= 0.0)  # the toe only rises
+
+
+def _com(m, q):
+    """Mass-weighted sum of the link CoMs (2,) from the joint points (independent of the
+    momentum formula in model.py)."""
+    p = MD.points(m, q)
+    l, d, mm = m.l, m.d, m.m
+    c = [p["knee_st"] * d[0] / l[0],
+         p["knee_st"] + (p["hip"] - p["knee_st"]) * d[1] / l[1],
+         p["hip"] + (p["head"] - p["hip"]) * d[2] / l[2],
+         p["hip"] + (p["knee_sw"] - p["hip"]) * (l[3] - d[3]) / l[3],
+         p["knee_sw"] + (p["foot_sw"] - p["knee_sw"]) * (l[4] - d[4]) / l[4]]
+    return sum(mi * ci for mi, ci in zip(mm, c))
+
+
+def test_cycle_double_stance_balances_energy_and_momentum():
+    """The locked phase's inverse dynamics against the analytic model: the inputs' work (hips,
+    trunk, crutch force at the shoulder; the locked knees and the pinned heel do none) equals the
+    change of kinetic + potential energy (FiveLink.energy), and the front heel's ground force plus
+    the crutch force and gravity give the change of the body's momentum (CoMs from the joint
+    points)."""
+    v = C.pilot_values(1.75, 80.7)
+    cm, r, ds = _ds(v)
+    m = cm.heel
+    t = ds["t_ms"] / 1000.0
+    q, dq = ds["q"], ds["dq"]
+    tau = np.column_stack([ds["hip_tau"][:, 1], ds["hip_tau"][:, 0], ds["pilot_tau"]])
+    Js = MD.batched_shoulder_jacobian(m, q)
+    power = (np.sum(tau * dq[:, [MD.SW_HIP, MD.ST_HIP, MD.TORSO]], axis=1)
+             + np.einsum("nk,nkj,nj->n", ds["crutch"], Js, dq))
+    work = np.trapezoid(power, t)
+    e0, e1 = (sum(MD.energy(m, q[i], dq[i])) for i in (0, -1))
+    assert abs(work) > 1.0
+    assert work == pytest.approx(e1 - e0, rel=1e-3)
+    mc = np.array([_com(m, qi) for qi in q])
+    ac = np.gradient(np.gradient(mc, t, axis=0, edge_order=2), t, axis=0, edge_order=2)
+    mg = float(np.sum(m.m)) * m.g
+    ext = ds["heel_force"] + ds["crutch"] - np.array([0.0, mg])
+    assert np.max(np.abs(ext[2:-2] - ac[2:-2])) < 1e-3 * mg   # finite differences: 1 ms^-2
+    # the pilot and the front heel carry the weight between them; the heel does not slip
+    assert np.all(ds["heel_force"][:, 1] > 0.0)
+    assert ds["no_slip_margin_bw"] > 0.0
+
+
+def test_stance_start_deg_does_not_shape_the_model():
+    """Since issue 14 the firmware derives point 5 (gait.stance_start): Table 4.2's
+    stance_start_deg is stored but changes nothing, so it is no decision variable and the model
+    does not see it."""
+    v = C.pilot_values(1.75, 80.7)
+    w = list(v)
+    w[P.P_STANCE_START_DEG] = 5000
+    assert P.P_STANCE_START_DEG not in C.DECISION
+    a, b = C.CycleModel(v).evaluate(v), C.CycleModel(w).evaluate(w)
+    assert a["cost"] == b["cost"] and list(a["plan"].coef) == list(b["plan"].coef)
+
+
+def test_default_set_meets_the_continuity_and_double_stance_constraints():
+    """The starting set is a consistent walk in the model: heel strike puts the swing foot on
+    the floor where double stance pins it, the back toe stays above the floor and is up at the
+    end of double stance."""
+    prob = C.Problem(C.pilot_values(1.75, 80.7))
+    m = prob.margins(prob.baseline)
+    for k in ("heel_strike_contact_mm", "back_toe_floor_mm", "back_toe_lift_mm",
+              "heel_no_slip_bw", "knee_straight_at_strike_deg", "heel_strike_speed_m_s"):
+        assert m[k] >= 0.0, (k, m[k])
 
 
 def _cli(*args):
@@ -191,10 +278,6 @@ def test_cli_not_converged_writes_no_parameter_file(tmp_path):
     assert rep["converged"] is False and rep["solver"]["evaluations"] <= len(C.DECISION) + 2
 
 
-@pytest.mark.xfail(reason="the optimiser's double-stance model still has the seed's free front "
-                   "knee (cycle.py); since issue 14 the firmware keeps it locked (docs/gait.md "
-                   "s.13), so the starting set violates the model's torso continuity: the model "
-                   "needs the new phase (issue 15, docs/optimal_gaits.md)", strict=False)
 def test_cli_optimised_file_is_accepted_by_the_device_table(tmp_path):
     out = tmp_path / "p.toml"
     p = _cli("optimize", "--height", "1.62", "--mass", "64", "--max-iter", "120", "--quiet",
