@@ -118,11 +118,11 @@ def cmd_optimize(args):
     sol = prob.solve(maxiter=args.max_iter, progress=prog)
     new = sol["values"]
     problems = paramfile.check(new)
-    converged = sol["success"] and sol["feasible"] and not problems
+    converged = sol["converged"] and not problems
     report = {
         "pilot": {"height_m": h, "mass_kg": m},
         "solver": {"method": "scipy.optimize COBYLA", "success": sol["success"],
-                   "status": sol["status"], "message": sol["message"],
+                   "status": sol["status"], "message": sol["message"], "result": sol["picked"],
                    "evaluations": sol["iterations"], "seconds": round(sol["seconds"], 2),
                    "max_evaluations": args.max_iter},
         "converged": converged,

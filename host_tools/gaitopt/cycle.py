@@ -158,8 +158,13 @@ class CycleModel:
     def __init__(self, values, pilot_weight=0.1):
         self.base = list(values)
         self.anthro = anthro_of(values)
+        # The toe clearance is a matter of the real feet (the bench's: heel 5 cm behind the
+        # ankle, toe foot - 5 cm ahead), for the stance foot (how high it holds the hip) and the
+        # swing foot: the same angles on pivot models with those feet (kinematics only).
         real = anthro_of(values, heel_offset_m=ANTH.Anthropometry.heel_offset_m)
         self.foot_toe_m, self.foot_heel_m = real.toe_ahead_of_ankle_m, real.heel_offset_m
+        self.real_heel = MD.ToePivotFiveLink(real, toe_m=-real.heel_offset_m)
+        self.real_toe = MD.ToePivotFiveLink(real)
         self.heel = MD.heel_pivot(self.anthro)
         self.toe = MD.ToePivotFiveLink(self.anthro)
         self.pilot_weight = float(pilot_weight)
@@ -213,8 +218,7 @@ class CycleModel:
         lo, hi = SWING_WINDOW
         for i in range(n):
             if lo * t_ss <= ts[i] <= hi * t_ss:
-                m = self._stance_model(torso - Q[i, MD.ST_HIP])
-                # the foot that can scuff is the bench's (toe and heel about the ankle)
+                m = self.real_heel if torso - Q[i, MD.ST_HIP] < 0.0 else self.real_toe
                 clear.append(MD.swing_lowest(m, Q[i], self.foot_toe_m, self.foot_heel_m)[1])
         m_end = self._stance_model(torso - Q[-1, MD.ST_HIP])
         v_end = MD.swing_foot(m_end, Q[-1], dQ[-1])[2]
@@ -434,8 +438,29 @@ class Problem:
         values = self.to_values(sol.x)
         r = self._eval(sol.x)
         m = self.margins(r)
-        feasible = m is not None and min(m[k] * s for k, s in self.SCALE.items()) >= -1e-3
+        feasible = self.feasible(m)
+        stopped = n[0] < int(maxiter)    # COBYLA ended on its own, not at the evaluation cap
+        picked = "last iterate"
+        if stopped and not feasible:
+            # COBYLA's last iterate can sit a rounding step outside a constraint (the stored
+            # ints make the margins a staircase): take its best evaluation that meets them all,
+            # if that is better than the start (or the start misses a constraint itself)
+            best = None
+            for key, res in self._cache.items():
+                if "infeasible" not in res and self.feasible(self.margins(res)) and (
+                        best is None or res["cost"] < best[1]["cost"]):
+                    best = (key, res)
+            start_ok = self.baseline is not None and self.feasible(self.margins(self.baseline))
+            if best is not None and (not start_ok or best[1]["cost"] < self.baseline["cost"]):
+                values, r = list(best[0]), best[1]
+                m, feasible = self.margins(r), True
+                picked = "best feasible evaluation (the last iterate misses a constraint)"
         return {"values": values, "result": r, "margins": m, "success": bool(sol.success),
-                "feasible": bool(feasible), "status": int(sol.status),
+                "converged": bool(stopped and feasible and (sol.success or picked != "last iterate")),
+                "picked": picked, "feasible": bool(feasible), "status": int(sol.status),
                 "message": str(sol.message), "iterations": int(getattr(sol, "nfev", n[0])),
                 "evaluations": self.evaluations, "seconds": time.perf_counter() - t0}
+
+    def feasible(self, m):
+        """Every constraint met (scaled margin >= -1e-3)."""
+        return m is not None and min(m[k] * s for k, s in self.SCALE.items()) >= -1e-3
