@@ -80,6 +80,7 @@ DEG = math.pi / 180.0
 CRUTCH_LEVER_M = 1.4
 INPUTS = ("sw_hip", "st_hip", "torso", "crutch_x", "crutch_y")
 WEIGHTS = (1.0, 1.0, 1.0, CRUTCH_LEVER_M, CRUTCH_LEVER_M)
+PILOT_TORQUE_MAX_NM = 40.0  # hil_bench/plant/dynamic.py PilotModel: the trunk torque bound
 CRUTCH_CONE = math.tan(math.radians(30.0))  # PilotModel: a crutch leans at most 30 deg
 
 
@@ -324,8 +325,9 @@ class CycleModel:
                 "pilot_rms_nm": float(np.sqrt(np.trapezoid(ph["pilot_tau"] ** 2, ph["t_ms"] / 1000) / dur)),
             }
         peak = max(max(p["hip_peak_nm"].values()) for p in phases.values())
+        pilot_peak = max(p["pilot_peak_nm"] for p in phases.values())
         return {"plan": plan, "ss": ss, "ds": ds, "phases": phases, "step_s": T, "bw_n": self.bw,
-                "hip_rms_nm": math.sqrt(hip_ms), "hip_peak_nm": peak,
+                "hip_rms_nm": math.sqrt(hip_ms), "hip_peak_nm": peak, "pilot_peak_nm": pilot_peak,
                 "pilot_rms_nm": math.sqrt(pilot_ms),
                 "crutch_impulse_bw_s": crutch_impulse / self.bw,
                 "cost": hip_ms + self.pilot_weight * pilot_ms}
@@ -402,6 +404,9 @@ class Problem:
             # contact switch takes away (the model has no impact dynamics): no faster than the
             # starting set's
             "heel_strike_speed_m_s": self.strike_speed_max - r["ss"]["strike_speed_m_s"],
+            # the pilot's trunk torque within what the bench's pilot can give (seed Sec. 5.2's
+            # bounded torso input; hil_bench/plant/dynamic.py PilotModel torque_max_nm)
+            "pilot_torque_peak_nm": PILOT_TORQUE_MAX_NM - r["pilot_peak_nm"],
             "pilot_rms_nm": self.pilot_rms_max - r["pilot_rms_nm"],
             "crutch_impulse_bw_s": self.crutch_max - r["crutch_impulse_bw_s"],
         }
@@ -409,7 +414,7 @@ class Problem:
     SCALE = {"hip_peak_nm": 0.1, "hip_rms_nm": 0.1, "toe_clearance_m": 100.0,
              "knee_straight_at_strike_deg": 1.0, "heel_strike_contact_mm": 0.2,
              "back_toe_floor_mm": 0.2, "back_toe_lift_mm": 0.2,
-             "heel_no_slip_bw": 10.0, "heel_strike_speed_m_s": 10.0, "pilot_rms_nm": 0.1, "crutch_impulse_bw_s": 10.0}
+             "heel_no_slip_bw": 10.0, "heel_strike_speed_m_s": 10.0, "pilot_torque_peak_nm": 0.1, "pilot_rms_nm": 0.1, "crutch_impulse_bw_s": 10.0}
 
     def constraints(self, z):
         m = self.margins(self._eval(z))
