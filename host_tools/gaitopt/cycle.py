@@ -30,8 +30,9 @@ strike: the swing foot on the floor (within the knee gate's LIFT_MM) where doubl
 and its heel no faster than the starting set's (the velocity the contact switch takes away);
 double stance: the back foot never below the floor and LIFT_MM + 3 mm up at the end (the knee
 gate's evidence that lets single stance start, fsm.LIFT_WAIT_MS); the front heel's ground force
-inside the friction cone (no slip, mu = the bench floor's 0.9) and pushing; the pilot's RMS effort
-and crutch impulse no more than the starting set's (or --pilot-rms-max).  Joint ranges: the
+inside the friction cone (no slip, mu = the bench floor's 0.9) and pushing; the pilot's trunk
+torque within the bench pilot's 40 N m; the pilot's RMS effort and crutch impulse no more than the
+starting set's (or --pilot-rms-max).  Joint ranges: the
 decision bounds are Table 4.2's rows, and gait.build refuses nodes beyond the hip hard stops.
 """
 import math
