@@ -199,6 +199,9 @@ def run_one(spec, opts):
         # ends"): a lift timeout ends the walk in static split stance, the documented safe path
         "lift_timeouts": int(b.loop.fsm.lift_timeouts),
         "contact_timeouts": int(b.loop.fsm.contact_timeouts),
+        # walk-on presses in static split stance given up: the back leg never showed unloaded
+        # (docs/fsm.md "Starting from static split stance"); the pilot rests there, knees locked
+        "start_timeouts": int(b.loop.fsm.start_timeouts),
         "loaded_knee_unlocks": metrics.loaded_unlocks,
         "toe_clearance_per_step_m": toe,
         "toe_clearance_min_m": min(toe) if toe else None,
@@ -249,6 +252,8 @@ def evaluate(results):
         "hip_rms_median_deg": round(float(np.median(rms)), 3) if rms else None,
         "standing_err_max_deg": max((r["standing_err_max_deg"] for r in ran), default=None),
         "not_back_to_standing": sum(1 for r in ran if r["final_state"] != "standing"),
+        "lift_timeouts": sum(r.get("lift_timeouts", 0) for r in ran),
+        "start_timeouts": sum(r.get("start_timeouts", 0) for r in ran),
     }
     checks["passed"] = (checks["refused"] == 0 and checks["falls"] == 0
                         and checks["loaded_knee_unlocks"] == 0

@@ -339,6 +339,7 @@ class GaitFSM:
             if t >= dur:
                 nxt = _END[s]
                 sw = self.swing
+                resume = 0
                 if s == DOUBLE_STANCE:
                     # The swing side flips at the end of every step, whether it rests in
                     # static split stance or walks straight on (Section 4.3).
@@ -354,6 +355,9 @@ class GaitFSM:
                                 return
                             nxt = STATIC_SPLIT_STANCE
                             self.lift_timeouts += 1
+                            # forward is still held: wait there for the back leg to unload,
+                            # as a walk-on press does (START_WAIT_MS, below)
+                            resume = 1
                 elif s == SINGLE_STANCE and self.foot_evidence and (self.foot_up >> sw) & 1:
                     # heel strike is due but the swing foot is still in the air: hold the
                     # swing's end posture a little longer (the stance leg keeps the weight)
@@ -365,6 +369,8 @@ class GaitFSM:
                     sw = 1 - sw
                 if self._guard_ok(nxt, sw):
                     self._enter(nxt, sw)
+                    if resume:
+                        self.starting = 1
                 else:
                     if not self.waiting:
                         self.waiting = 1

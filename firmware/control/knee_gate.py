@@ -35,6 +35,7 @@ from firmware import fixed as X
 LIFT_MM = const(5)          # a foot this much above the other one is off the ground
 SEPARATE_MM = const(80)      # ankles at least this far apart: the lever rule applies
 SHARE_MAX_PM = const(350)    # the leg may be unlocked at this share of the weight, per mille
+START_SHARE_PM = const(450)  # a walk-on from static split stance: the back leg's share (below)
 WAIT_MAX_MS = const(100)     # a swing unlock held back this long is given up (trip)
 LOADED_PM = const(600)       # double stance: a front leg with this share keeps its knee locked
 SWING_LOADED_PM = const(800) # first step / single stance: a swing leg with this share is held
@@ -202,15 +203,20 @@ class KneeGate:
         return up
 
     def legs_unloaded(self, meas, plan):
-        """Bit leg set: positive evidence that the leg carries (almost) nothing, its foot
-        LIFT_MM up or the lever rule's share at most SHARE_MAX_PM (a walk-on from static split
-        stance waits for it on the back leg, fsm.START_WAIT_MS).  Tick-safe; evaluates."""
+        """Bit leg set: evidence that the leg carries (almost) nothing, for a walk-on from
+        static split stance (fsm.START_WAIT_MS): its foot LIFT_MM up, or, with the feet apart,
+        the lever rule's share at most START_SHARE_PM.  The rule reads high on an unloaded back
+        leg (it cannot see the crutches: 360-420 per mille on bench back legs carrying nothing,
+        with the front leg on 0.75 BW), so the start accepts more than SHARE_MAX_PM.  But not
+        while the other foot is LIFT_MM or more up: then this leg carries the pilot wherever the
+        centre of mass is (the bench: 0.57 BW on a back leg read 287 per mille, the front foot
+        16 mm in the air).  Tick-safe; evaluates."""
         self.measure(meas, plan)
         up = 0
-        if self.unloaded(0):
-            up = 1
-        if self.unloaded(1):
-            up |= 2
+        for leg in range(2):
+            lift = self.lift_mm[leg]
+            if lift >= LIFT_MM or (self.share_pm[leg] <= START_SHARE_PM and lift > -LIFT_MM):
+                up |= 1 << leg
         return up
 
     def unloaded(self, leg):

@@ -8,7 +8,8 @@ woman's height and the 95th-percentile man's, anthropometry.SIZE_RANGE), four pr
 parallel (about 1-2 min of wall time on 2 cores).  What must hold on every one: the pilot does not
 fall, and either the walk completes or the firmware stopped it one of the documented safe ways
 (FAULT from the knee gate, docs/fsm.md "Unlock gate"; static split stance when a back foot did not
-lift, "Foot evidence at the step ends").  The campaign-wide targets are
+lift, "Foot evidence at the step ends", or when a walk-on found the back leg loaded, "Starting from
+static split stance").  The campaign-wide targets are
 `make walk-campaign`'s.
 """
 
@@ -46,9 +47,10 @@ def test_no_fall_and_a_safe_end(runs, case):
         # FAULT holds the posture, and the run watched it for a fall afterwards (above)
         assert set(r["trips"]) & {"knee_guard", "tracking"}, r["trips"]
     elif r["final_state"] == "static_split_stance":
-        # the other one: a back foot that did not lift ended the walk in static split stance,
-        # both knees locked (docs/fsm.md "Foot evidence at the step ends")
-        assert r["lift_timeouts"] >= 1, r
+        # the other ones: a back foot that did not lift ended the walk in static split stance,
+        # or a walk-on press there found the back leg still loaded; both knees locked
+        # (docs/fsm.md "Foot evidence at the step ends", "Starting from static split stance")
+        assert r["lift_timeouts"] + r["start_timeouts"] >= 1, r
     else:
         assert r["final_state"] == "standing" and r["steps"] >= 8, (r["final_state"], r["steps"])
 
