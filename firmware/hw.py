@@ -78,6 +78,8 @@ _CAN_F_BUS_OFF = const(1)
 _CAN_PS_OPERATION_ENABLED = const(4)
 _CAN_STALE_MS = const(5)
 _ENC_S_FLAGS = const(0)
+_ENC_R_FULL = const(-2)
+_ENC_R_BAD_WORD = const(-3)
 _ENC_S_MDEG = const(2)
 _CAN_S_AGE = const(12)
 _CAN_S_LF = const(16)
@@ -206,7 +208,15 @@ _LOG_MAP = _LOG_FROM_MEAS + bytes([_LOG_FROM_OUT[i] | (0x80 if i & 1 else 0)
 # DriverHw._hs: drive_fold ORs them into the tick's flags together with the drives' bits.
 HS_IMU = const(0)            # SF_IMU | SF_IMU_EVENT from the last IMU slot
 HS_SLOW = const(1)           # SF_LOG | SF_PILOT | SF_BATT_* from the last slow slot
-HS_WORDS = const(2)
+HS_KENC_SF = const(2)        # SF_KNEE_ENC_L / _R from each knee encoder's last slot
+HS_KENC_EV = const(3)        # bit leg: that knee encoder's last read had an event (SF_ENC_EVENT)
+HS_DFLAGS = const(4)         # the CAN master's flags, copied in by read() (not held: every tick)
+HS_WORDS = const(5)
+
+# read_fold's mask: bits 0..3 the encoders (HIP_L .. KNEE_R) still to read, bits 4..7 the
+# encoders read this tick (folded); its results below 0: a read that needs the full path
+_RF_HIPS = const(0x33)       # both hips: read and fold
+_RF_FOLD = const(4)          # shift from a read bit to its fold bit
 
 
 def drive_fold_plain(meas, st, hs, dflags):
@@ -237,6 +247,55 @@ def drive_fold_plain(meas, st, hs, dflags):
     return f
 
 
+def read_fold_plain(meas, tab, mask, hs):
+    """The plain twin of kernels.read_fold: DriverHw.read's encoders and summary bits in one
+    call.  tab = (s0, bus0, .. s3, bus3, drive_st): each encoder's AS5048A state array (S_*)
+    and bus tuple (AS5048A._bus), in the order HIP_L, HIP_R, KNEE_L, KNEE_R, then
+    CanMaster._st.  For each encoder in mask bits 0..3 the common path of its read()
+    (as5048a.enc_read_plain); one that needs the driver's full path returns -1 - i (R_FULL)
+    or -5 - i (R_BAD_WORD) at once, and the caller finishes it (AS5048A.resume) and calls
+    again without the bits <= i.  Then the encoders of mask bits 4..7 folded: the angles into
+    meas[M_HIP_L + i], the hips' SF_HIP_ENC_* bits, the knees' held bits hs[HS_KENC_SF] and
+    hs[HS_KENC_EV], SF_ENC_EVENT; and drive_fold_plain with the master's flags hs[HS_DFLAGS].
+    Returns the summary bits."""
+    i = 0
+    while i < 4:
+        if mask & (1 << i):
+            bus = tab[i + i + 1]
+            c = ENC.enc_read_plain(tab[i + i], bus[3], bus)
+            if c == ENC.R_FULL:
+                return -1 - i
+            if c == ENC.R_BAD_WORD:
+                return -5 - i
+        i += 1
+    f = 0
+    ev = 0
+    for i in range(4):
+        if mask & (1 << (i + _RF_FOLD)):
+            s = tab[i + i]
+            meas[_L_M_HIP_L + i] = s[_ENC_S_MDEG]
+            ef = s[_ENC_S_FLAGS]
+            if i < 2:
+                if ef & _ENC_BAD:
+                    f |= _SV_SF_HIP_ENC_L << i
+                ev |= ef & _ENC_EVENT
+            else:
+                b = _SV_SF_HIP_ENC_L << i
+                k = hs[HS_KENC_SF] & ~b
+                if ef & _ENC_BAD:
+                    k |= b
+                hs[HS_KENC_SF] = k
+                b = 1 << (i - KNEE_L)
+                k = hs[HS_KENC_EV] & ~b
+                if ef & _ENC_EVENT:
+                    k |= b
+                hs[HS_KENC_EV] = k
+    if ev or hs[HS_KENC_EV]:
+        f |= _SV_SF_ENC_EVENT
+    f |= hs[HS_KENC_SF]
+    return f | drive_fold_plain(meas, tab[8], hs, hs[HS_DFLAGS])
+
+
 def _check_copies():
     # read() tests "moving" as lock_state & 1: only LOCKING and UNLOCKING are odd
     for v in (STP.UNLOCKED, STP.LOCKING, STP.LOCKED, STP.UNLOCKING, STP.LOCK_FAULT):
@@ -249,6 +308,8 @@ def _check_copies():
         (_CAN_PS_OPERATION_ENABLED, CAN.PS_OPERATION_ENABLED),
         (_CAN_STALE_MS, CAN.STALE_MS),
         (_ENC_S_FLAGS, ENC.S_FLAGS),
+        (_ENC_R_FULL, ENC.R_FULL),
+        (_ENC_R_BAD_WORD, ENC.R_BAD_WORD),
         (_ENC_S_MDEG, ENC.S_MDEG),
         (_CAN_S_AGE, CAN.S_AGE),
         (_CAN_S_LF, CAN.S_LF),
@@ -360,12 +421,9 @@ class DriverHw:
         self.loop = None
         self.ready = 0                 # set by background() once the drives are enabled
         self.rec = array("i", [0] * SD.N_FIELDS)
-        self._knee_cmd = -1            # unknown: the first actuate() commands both knees
         self._slot = SLOT_FRAME - 1    # slot of the last tick (SLOTS); the first tick is 0
         self._hs = array("i", [0] * HS_WORDS)   # summary bits held between their slots
         self._hs[HS_IMU] = _SV_SF_IMU
-        self._kenc_sf = 0
-        self._kenc_ev = 0
         imu.poll_ms = _HALF_FRAME      # the IMU is polled every 5 ms: its ages count ms
         for i in range(4):
             # DIAG frames (every DIAG_PERIOD reads) spread over different ticks
@@ -400,8 +458,16 @@ class DriverHw:
         self._sd_ring = sdlog.ring
         self._sd_t = sdlog._t
         self._log_src = None           # (meas, out, _LOG_MAP) of the loop, at attach()
-        self._drive_fold = _K.drive_fold or drive_fold_plain
         self._drv_st = drives._st      # the CAN master's state array (never replaced)
+        # the encoders' reads and every summary fold of read() in one call (read_fold): the
+        # encoders' state arrays and bus tuples and the drives' state array, made once
+        t = []
+        for e in encoders:
+            t.append(e._s)
+            t.append(e._bus)
+        t.append(drives._st)
+        self._rf_tab = tuple(t)
+        self._read_fold = _K.read_fold or read_fold_plain
 
     def attach(self, loop):
         self.loop = loop
@@ -431,26 +497,9 @@ class DriverHw:
         flags = self._bg_flags
         if flags:
             self._bg_flags = 0     # (the tick preempts background(), never the other way)
-        enc = self.enc
-        # --- every tick: the hip loop's inputs --------------------------------------------
-        # (each encoder's angle and flags are words of its state array, as5048a.S_*)
-        e = enc[HIP_L]
-        e.read()
-        s = e._s
-        meas[_L_M_HIP_L] = s[_ENC_S_MDEG]
-        ef = s[_ENC_S_FLAGS]
-        if ef & _ENC_BAD:
-            flags |= _SV_SF_HIP_ENC_L
-        ev = ef & _ENC_EVENT
-        e = enc[HIP_R]
-        e.read()
-        s = e._s
-        meas[_L_M_HIP_R] = s[_ENC_S_MDEG]
-        ef = s[_ENC_S_FLAGS]
-        if ef & _ENC_BAD:
-            flags |= _SV_SF_HIP_ENC_L << 1
-        ev |= ef & _ENC_EVENT
-        # --- the one slot of this tick (SLOTS) -----------------------------------------------
+        hs = self._hs
+        # --- the one slot of this tick (SLOTS); the knee encoders' reads are read_fold's ---
+        mask = _RF_HIPS
         if half == SLOT_IMU:
             self._imu_poll()
             imu = self.imu
@@ -461,24 +510,11 @@ class DriverHw:
                 f = _SV_SF_IMU
             if imf & _IMU_EVENT:
                 f |= _SV_SF_IMU_EVENT
-            self._hs[HS_IMU] = f
-        elif half == SLOT_KNEE_ENC_L or half == SLOT_KNEE_ENC_R:
-            leg = half - SLOT_KNEE_ENC_L
-            e = enc[KNEE_L + leg]
-            e.read()
-            s = e._s
-            meas[_L_M_KNEE_L + leg] = s[_ENC_S_MDEG]
-            ef = s[_ENC_S_FLAGS]
-            bit = _SV_SF_HIP_ENC_L << (KNEE_L + leg)
-            f = self._kenc_sf & ~bit
-            if ef & _ENC_BAD:
-                f |= bit
-            self._kenc_sf = f
-            bit = 1 << leg
-            f = self._kenc_ev & ~bit
-            if ef & _ENC_EVENT:
-                f |= bit
-            self._kenc_ev = f
+            hs[HS_IMU] = f
+        elif half == SLOT_KNEE_ENC_L:
+            mask = _RF_HIPS | 0x44     # + the left knee encoder: read and fold
+        elif half == SLOT_KNEE_ENC_R:
+            mask = _RF_HIPS | 0x88
         elif slot == SLOT_SLOW:
             f = 0
             sd = self.sd
@@ -501,14 +537,21 @@ class DriverHw:
             else:
                 meas[_L_M_BATTERY_PCT] = 100
                 meas[_L_M_BATT_TEMP] = 250
-            self._hs[HS_SLOW] = f
+            hs[HS_SLOW] = f
         # (SLOT_CLUTCH_L / _R: below, with the clutches that move)
-        if ev or self._kenc_ev:
-            flags |= _SV_SF_ENC_EVENT
-        flags |= self._kenc_sf
-        # --- every tick: drive feedback (the CAN master drained it in the last actuate) and
-        # the held summary bits, one kernel call (drive_fold) ---------------------------------
-        flags |= self._drive_fold(meas, self._drv_st, self._hs, self.drives.flags)
+        # --- every tick: the hip encoders (and this slot's knee encoder), each encoder's
+        # angle and summary bits, the drive feedback (the CAN master drained it in the last
+        # actuate) and the held summary bits: one kernel call (read_fold); a read that needs
+        # its driver's full path (priming, DIAG, recovery) comes back here and goes on after
+        hs[HS_DFLAGS] = self.drives.flags
+        r = self._read_fold(meas, self._rf_tab, mask, hs)
+        while r < 0:
+            j = -1 - r
+            i = j & 3
+            self.enc[i].resume(_ENC_R_BAD_WORD if j & 4 else _ENC_R_FULL)
+            mask &= ~((2 << i) - 1) | 0xF0
+            r = self._read_fold(meas, self._rf_tab, mask, hs)
+        flags |= r
         # --- knee clutches: every tick while one moves (its lock state machine counts move
         # time in polls), at rest once per frame in its own slot; the lock state every tick ---
         # (the two legs written out: no loop, the per-leg bits folded into constants; the
@@ -556,17 +599,32 @@ class DriverHw:
         # made while the driver was busy (homing at boot) is not lost and a clutch still
         # travelling the other way is retargeted at once.  LOCK_FAULT is left to the
         # supervisor: no blind retry.
+        # (the same test lock()/unlock() start with, here to save two calls a tick; the two
+        # legs written out.)  The lock state after the command goes into the log record here:
+        # log() comes next in every tick (loop.py), so it does not read both clutches again.
         kc = out[_L_O_KNEE_CMD]
-        for leg in range(2):
-            k = self.knees[leg]
+        knees = self.knees
+        r = self.rec
+        k = knees[0]
+        st = k.lock_state
+        if kc & 1:
+            if st == _STP_UNLOCKED or st == _STP_UNLOCKING:
+                k.lock()
+                st = k.lock_state
+        elif st == _STP_LOCKED or st == _STP_LOCKING:
+            k.unlock()
             st = k.lock_state
-            # (the same test lock()/unlock() start with, here to save two calls a tick)
-            if kc & (1 << leg):
-                if st == _STP_UNLOCKED or st == _STP_UNLOCKING:
-                    k.lock()
-            elif st == _STP_LOCKED or st == _STP_LOCKING:
-                k.unlock()
-        self._knee_cmd = kc
+        r[_SD_I_KNEE_LOCK_L] = st
+        k = knees[1]
+        st = k.lock_state
+        if kc & 2:
+            if st == _STP_UNLOCKED or st == _STP_UNLOCKING:
+                k.lock()
+                st = k.lock_state
+        elif st == _STP_LOCKED or st == _STP_LOCKING:
+            k.unlock()
+            st = k.lock_state
+        r[_SD_I_KNEE_LOCK_R] = st
         cue = self.cue
         if cue is not None:
             st = out[_L_O_STATE]
@@ -590,9 +648,7 @@ class DriverHw:
         r = self.rec
         r[_SD_I_TICK] = loop.ticks
         r[_SD_I_TIME_MS] = loop.fsm.t_ms
-        knees = self.knees
-        r[_SD_I_KNEE_LOCK_L] = knees[0].lock_state
-        r[_SD_I_KNEE_LOCK_R] = knees[1].lock_state
+        # (the two clutches' lock states: stored by actuate(), which runs just before)
         r[_SD_I_TICK_US] = self.tick_us
         link = self.link
         r[_SD_I_BUTTONS] = link.held if link is not None else 0

@@ -1097,6 +1097,132 @@ def drive_fold(meas: ptr32, st: ptr32, hs: ptr32, dflags: int) -> int:
         leg += 1
     return f
 # ---- end i13glue -----------------------------------------------------------------------
+# ---- i13: read_fold, the encoders and the summary bits of DriverHw.read (10.13) ---------
+@micropython.viper
+def read_fold(meas: ptr32, tab, mask: int, hs: ptr32) -> int:
+    # firmware/hw.py read_fold_plain step for step.  tab = (s0, bus0, s1, bus1, s2, bus2, s3,
+    # bus3, drive_st): per encoder (hip L, hip R, knee L, knee R) its AS5048A state array and
+    # its bus tuple (cs.value, spi.write_readinto, READ_ANGLE frame, rx), then CanMaster._st.
+    # mask bits 0..3: the encoders still to read (each as enc_read above, step for step);
+    # bits 4..7: the encoders read this tick, folded.  A read that needs the driver's full path
+    # returns -1 - i (R_FULL, no frame sent) or -5 - i (R_BAD_WORD, the word in rx): Python
+    # finishes that read and calls again without the bits <= i.  Then the fold: angles into
+    # meas[0..3] (M_HIP_L.. M_KNEE_R), the encoder summary bits (hips SF_HIP_ENC_*, knees held
+    # in hs[2] = HS_KENC_SF, their events in hs[3] = HS_KENC_EV, SF_ENC_EVENT), and drive_fold
+    # (above) written out, with the master's flags in hs[4] (HS_DFLAGS).  Returns the bits.
+    i = 0
+    while i < 4:
+        if mask & (1 << i):
+            s = ptr32(tab[i + i])
+            bus = tab[i + i + 1]
+            rx = ptr8(bus[3])
+            f = s[0] & ~0x27                      # ~_PER_CALL
+            s[0] = f
+            left = s[4] - 1
+            if s[6] != 0 or s[5] == 0 or left < 0:
+                return -1 - i                     # R_FULL
+            s[4] = left
+            cs = bus[0]
+            cs(0)
+            bus[1](bus[2], bus[3])
+            cs(1)
+            w = (rx[0] << 8) | rx[1]
+            p = w ^ (w >> 8)
+            p ^= p >> 4
+            p ^= p >> 2
+            p ^= p >> 1
+            c = w & 0x3FFF
+            if (p & 1) != 0 or (w & 0x4000) != 0 or c == 0:
+                return -5 - i                     # R_BAD_WORD
+            if f & 0x1300:                        # _DIAG_INVALID: AS5048A._fail written out
+                a = s[3]
+                if a < 0x3FFFFFF:
+                    a += 1
+                    s[3] = a
+                if a > 5:                         # STALE_AFTER
+                    f |= 0x0008                   # F_STALE
+                s[0] = f
+            else:
+                if c == s[1]:
+                    n = s[7]
+                    if n < 500:                   # FROZEN_AFTER
+                        n += 1
+                        s[7] = n
+                        if n == 500:
+                            s[10] = s[10] + 1
+                            f |= 0x0010           # F_FROZEN
+                else:
+                    s[7] = 0
+                    f &= ~0x0010
+                    s[1] = c
+                    d = c - s[8]
+                    if d >= 8192:
+                        d -= 16384
+                    elif d < -8192:
+                        d += 16384
+                    p = d * 5625
+                    if p >= 0:
+                        a = (p >> 8) + ((p >> 7) & 1)
+                    else:
+                        p = 0 - p
+                        a = 0 - ((p >> 8) + ((p >> 7) & 1))
+                    if ((s[9] >> 31) & 1) != 0 and a != -180000:
+                        a = 0 - a
+                    s[2] = a
+                s[3] = 0
+                s[0] = f & ~0x0008
+        i += 1
+    # the fold (every word tested is a flag word >= 0; the angle is a bit copy)
+    f = 0
+    ev = 0
+    i = 0
+    while i < 4:
+        if mask & (16 << i):
+            s = ptr32(tab[i + i])
+            meas[i] = s[2]                        # S_MDEG -> M_HIP_L + i
+            ef = s[0]
+            if i < 2:
+                if ef & 0x1308:                   # _ENC_BAD
+                    f |= 1 << i                   # SF_HIP_ENC_L / _R
+                ev |= ef & 0x0017                 # _ENC_EVENT
+            else:
+                b = 1 << i                        # SF_KNEE_ENC_L / _R
+                k = hs[2] & ~b
+                if ef & 0x1308:
+                    k |= b
+                hs[2] = k
+                b = 1 << (i - 2)
+                k = hs[3] & ~b
+                if ef & 0x0017:
+                    k |= b
+                hs[3] = k
+        i += 1
+    if ev != 0 or hs[3] != 0:
+        f |= 0x0010                               # SF_ENC_EVENT
+    f |= hs[2]
+    st = ptr32(tab[8])
+    meas[5] = st[10]
+    meas[6] = st[11]
+    meas[7] = st[8]
+    meas[8] = st[9]
+    meas[9] = st[4]
+    meas[10] = st[5]
+    f |= hs[0] | hs[1]
+    dflags = hs[4]
+    if dflags & 0x0001:                  # CAN F_BUS_OFF
+        f |= 0x0800                      # SF_BUS_OFF
+    if dflags & 0x2000A:                 # CAN.SUM_WARN
+        f |= 0x1000                      # SF_CAN_WARN
+    leg = 0
+    while leg < 2:
+        lf = st[16 + leg]                # S_LF
+        if (lf & 0x0404) != 0 or st[2 + leg] != 4 or st[12 + leg] > 5:   # SUM_LINK, S_PS, S_AGE
+            f |= 0x0080 << leg           # SF_DRIVE_LINK_L / _R
+        if (lf & 0x0210) != 0:           # CAN.SUM_FAULT
+            f |= 0x0200 << leg           # SF_DRIVE_FAULT_L / _R
+        leg += 1
+    return f
+# ---- end i13 read_fold --------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -1114,6 +1240,7 @@ sup_post = None
 enc_read = None
 sd_put = None       # i13log (10.11)
 drive_fold = None
+read_fold = None    # 10.13
 
 if HAVE_VIPER:
     try:
@@ -1143,4 +1270,5 @@ if HAVE_VIPER:
     enc_read = _ns["enc_read"]
     sd_put = _ns["sd_put"]          # i13log (10.11)
     drive_fold = _ns["drive_fold"]
+    read_fold = _ns["read_fold"]
     _ns = None

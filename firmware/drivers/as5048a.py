@@ -324,6 +324,11 @@ class AS5048A:
         c = enc_read(self._s, self._rx, self._bus)
         if c >= R_FAILED:
             return c
+        return self.resume(c)
+
+    def resume(self, c):
+        """The rest of a read whose common path (enc_read, or hw.read_fold) returned c =
+        R_FULL (no frame sent) or R_BAD_WORD (the answer in rx needs the recovery path)."""
         if c == R_FULL:
             return self._read_full()
         rx = self._rx

@@ -116,3 +116,152 @@ def compare(n, seed, fold):
         if a != r or list(ma) != list(mr):
             bad_ref += 1
     return n, bad, bad_ref
+
+
+# ---- 10.13: read_fold (the encoders' common path + every summary fold of DriverHw.read) ------
+def _enc_cases():
+    try:
+        from tests.firmware import enc_cases
+    except ImportError:      # the emulated boards import the case modules from their own folder
+        import enc_cases
+    return enc_cases
+
+
+def read_fold_reference(meas, encs, d, hs, mask, dflags, E):
+    """What DriverHw.read did before read_fold (10.12's code), over lists: each encoder of
+    mask bits 0..3 read by enc_cases.reference (the AS5048A rules, no shared code); one that
+    needs the full path ends the call (-1 - i, -5 - i); then the fold as read() wrote it
+    (hip bits and events, the knees' held words kenc_sf / kenc_ev as hs[2] / hs[3]) and
+    reference() above for the drives (the CanMaster's views).  encs: (state list, Bus)."""
+    from firmware.drivers import as5048a as A
+
+    for i in range(4):
+        if mask & (1 << i):
+            s, bus = encs[i]
+            c, _ = E.reference(s, bus.rx, bus.t)
+            if c == A.R_FULL:
+                return -1 - i
+            if c == A.R_BAD_WORD:
+                return -5 - i
+    flags = 0
+    ev = 0
+    for i in (0, 1):
+        if mask & (16 << i):
+            s = encs[i][0]
+            meas[L.M_HIP_L + i] = s[A.S_MDEG]
+            ef = s[A.S_FLAGS]
+            if ef & (A.F_STALE | A.F_DIAG_OCF | A.F_DIAG_COF | A.F_NO_DIAG):
+                flags |= SV.SF_HIP_ENC_L << i
+            ev |= ef & (A.F_PARITY | A.F_ERROR_FLAG | A.F_LINE | A.F_FROZEN)
+    for leg in (0, 1):
+        if mask & (64 << leg):
+            s = encs[2 + leg][0]
+            meas[L.M_KNEE_L + leg] = s[A.S_MDEG]
+            ef = s[A.S_FLAGS]
+            bit = SV.SF_KNEE_ENC_L << leg
+            f = hs[2] & ~bit
+            if ef & (A.F_STALE | A.F_DIAG_OCF | A.F_DIAG_COF | A.F_NO_DIAG):
+                f |= bit
+            hs[2] = f
+            bit = 1 << leg
+            f = hs[3] & ~bit
+            if ef & (A.F_PARITY | A.F_ERROR_FLAG | A.F_LINE | A.F_FROZEN):
+                f |= bit
+            hs[3] = f
+    if ev or hs[3]:
+        flags |= SV.SF_ENC_EVENT
+    flags |= hs[2]
+    return flags | reference(meas, d, hs, dflags)
+
+
+def compare_read_fold(n, seed, fold):
+    """n random cases: fold (the kernel, or the twin) against hw.read_fold_plain, and the twin
+    against read_fold_reference.  Each case: four encoder states and MISO words from
+    enc_cases (every path of the common read), a random read mask and fold mask, a CanMaster
+    state from case(), random held words.  Both sides must agree on the result, every word of
+    meas[], of the four encoder states, of the drive state and of hs[], the bus calls and rx.
+    Returns (cases, mismatches of fold, mismatches of the twin, results < 0 seen)."""
+    from firmware.drivers import as5048a as A
+
+    E = _enc_cases()
+    rng = Lcg(seed)
+    d = CAN.CanMaster(_Bus(), (1, 2))
+    st = d._st
+    sides = []
+    for k in range(3):
+        encs = [(array("i", [0] * A.S_WORDS), E.Bus()) for _ in range(4)]
+        sides.append(encs)
+    hs = [array("i", [0] * HW.HS_WORDS) for _ in range(2)]
+    ms = [array("i", [0] * L.N_MEAS) for _ in range(3)]
+    bad = bad_ref = neg = 0
+    for i in range(n):
+        h0 = array("i", [0] * HW.HS_WORDS)
+        dflags = case(rng, st, h0)
+        h0[HW.HS_KENC_SF] = rng.below(4) << 2
+        h0[HW.HS_KENC_EV] = rng.below(4)
+        h0[HW.HS_DFLAGS] = dflags
+        words = []
+        s0 = array("i", [0] * A.S_WORDS)
+        for e in range(4):
+            w = E._word(rng, rng.below(16384))
+            E._state(rng, s0, w)
+            if rng.below(2):
+                s0[A.S_BUSY] = 0           # the common path more often than the full one
+                s0[A.S_PRIMED] = 1
+                if s0[A.S_LEFT] == 0:
+                    s0[A.S_LEFT] = 7
+            for side in sides:
+                for k in range(A.S_WORDS):
+                    side[e][0][k] = s0[k]
+            words.append(w)
+        r = rng.below(4)
+        mask = (0x33, 0x77, 0xBB, rng.below(256))[r]
+        for side in sides:
+            for e in range(4):
+                b = side[e][1]
+                b.word = words[e]
+                b.log = []
+                b.rx[0] = 0xA5
+                b.rx[1] = 0x5A
+        for j in range(L.N_MEAS):
+            v = rng.i32()
+            for m in ms:
+                m[j] = v
+        for h in hs:
+            for j in range(HW.HS_WORDS):
+                h[j] = h0[j]
+        st0 = list(st)
+
+        def tab(encs):
+            t = []
+            for s, b in encs:
+                t.append(s)
+                t.append(b.t)
+            t.append(st)
+            return tuple(t)
+
+        a = fold(ms[0], tab(sides[0]), mask, hs[0])
+        b = HW.read_fold_plain(ms[1], tab(sides[1]), mask, hs[1])
+        ref_encs = [(list(s), bus) for s, bus in sides[2]]
+        hr = list(h0)
+        rr = read_fold_reference(ms[2], ref_encs, d, hr, mask, dflags, E)
+        if b < 0:
+            neg += 1
+        same = a == b and list(ms[0]) == list(ms[1]) and list(hs[0]) == list(hs[1])
+        for e in range(4):
+            ea, eb = sides[0][e], sides[1][e]
+            same = same and list(ea[0]) == list(eb[0]) and ea[1].log == eb[1].log
+            same = same and ea[1].rx == eb[1].rx
+        if not same or list(st) != st0:
+            bad += 1
+        if b < 0:
+            # a read left for the full path: only the reads before it count
+            okr = rr == b
+        else:
+            okr = rr == b and list(ms[2]) == list(ms[1]) and hr == list(hs[1])
+        for e in range(4):
+            okr = okr and ref_encs[e][0] == list(sides[1][e][0])
+            okr = okr and sides[2][e][1].log == sides[1][e][1].log
+        if not okr:
+            bad_ref += 1
+    return n, bad, bad_ref, neg

@@ -993,6 +993,13 @@ def profile(costs):
     # `sensors` stage's self time was the proxies', docs/performance.md 10.10.)
     for e in hw.enc:
         e.read = _wrap(acc, ix["sensors.encoders"], e.read)[0]
+        if hasattr(e, "resume"):
+            e.resume = _wrap(acc, ix["sensors.encoders"], e.resume)[1]
+    if hasattr(hw, "_read_fold"):
+        # 10.13: DriverHw.read calls the encoders' common path itself, in one kernel call with
+        # the fold of every summary bit and the drive feedback (hw.read_fold); the stage is that
+        # call plus the drivers' full paths (resume)
+        hw._read_fold = _wrap(acc, ix["sensors.encoders"], hw._read_fold)[3]
     for k in hw.knees:
         k.poll = _wrap(acc, ix["sensors.knees"], k.poll)[0]
     if hw.cue is not None:
@@ -1111,6 +1118,14 @@ def glue(warm=3000, m=500):
     c1 = {}.get
     for e in hw.enc:
         e.read = c0                  # an instance attribute shadows the method
+    if hasattr(hw, "_rf_tab"):
+        # 10.13: the encoders' frames are sent from read_fold: a null bus for each (the reply
+        # buffer keeps the stub's last answer, so the common path runs as in the session)
+        t = list(hw._rf_tab)
+        for i in range(4):
+            b = t[2 * i + 1]
+            t[2 * i + 1] = ([].count, {}.get, b[2], b[3])
+        hw._rf_tab = tuple(t)
     for k in hw.knees:
         k.poll = c0
     hw._imu_poll = c0
@@ -1472,6 +1487,13 @@ def kernels_equal():
             import glue_cases
         n, bad, bad_ref = glue_cases.compare(3000, 1, K.drive_fold)
         out["drive_fold"] = [n, bad + bad_ref]
+    if K.read_fold is not None:
+        try:
+            from tests.firmware import glue_cases
+        except ImportError:
+            import glue_cases
+        n, bad, bad_ref, neg = glue_cases.compare_read_fold(1500, 1, K.read_fold)
+        out["read_fold"] = [n, bad + bad_ref, neg]     # neg: cases left for the full path
     return out
 
 

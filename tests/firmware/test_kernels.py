@@ -816,3 +816,21 @@ def test_drive_fold_twin_against_the_views_and_viper_equals_plain():
     for seed in (1, 2, 3):
         n, bad, bad_ref = glue_cases.compare(2000, seed, fold)
         assert bad == 0 and bad_ref == 0, (seed, bad, bad_ref)
+
+
+def test_read_fold_twin_against_the_old_read_and_viper_equals_plain():
+    # DriverHw.read's encoders and summary bits in one call (docs/performance.md 10.13): four
+    # encoders with enc_cases' states and words (every path of the common read, the full path's
+    # early returns), random read / fold masks, a CanMaster state and held words at random; the
+    # twin against 10.12's read() code over enc_cases.reference and the CanMaster's views, the
+    # kernel against the twin (without viper: the twin against itself)
+    import glue_cases
+
+    from firmware import hw as HW
+
+    assert (K.read_fold is not None) == HAVE_VIPER
+    fold = K.read_fold or HW.read_fold_plain
+    for seed in (1, 2, 3):
+        n, bad, bad_ref, neg = glue_cases.compare_read_fold(1500, seed, fold)
+        assert bad == 0 and bad_ref == 0, (seed, bad, bad_ref)
+        assert 100 < neg < n - 100, neg          # both the early returns and the folds
