@@ -535,40 +535,110 @@ class CanMaster:
         st[S_MAXP] = self._max_permille
 
     # ------------------------------------------------------------------ tick
-    def tick(self, torque_l_mNm, torque_r_mNm):
-        self.receive()
-        self.command(torque_l_mNm, torque_r_mNm)
+    def tick(self, torque_l_mNm, torque_r_mNm, parts=3):
+        """The tick: receive() (parts bit 0) then command() (bit 1), in one call (the two
+        halves written out here: two Python calls a tick fewer, docs/performance.md 10.13)."""
+        if parts & 1:
+            # --- receive: drain up to _MAX_RX frames, then per-drive bookkeeping (loss,
+            # heartbeat, age)
+            self._ms = (self._ms + 1) & _LIM30   # wraps after 12 days; differences masked
+            st = self._st
+            rx = self._rx
+            d = self._rxbuf
+            io = self._rxio
+            # the whole drain, TPDO decode included, is one kernel call (4 frames a tick); it
+            # comes back only for a drive's EMCY / heartbeat / SDO frame (_dispatch)
+            st[S_NRX] = 0
+            r = can_drain(st, d, rx, io)
+            while r > 0:
+                self._dispatch((r & 3) - 1, r & 0x780, r >> 12)
+                r = can_drain(st, d, rx, io)
+            n = -r
+            self.rx_frames = (self.rx_frames + n) & _LIM30
+            if n == _MAX_RX and self._any(0):
+                self.rx_backlog = (self.rx_backlog + 1) & _LIM30
+                self._mflags |= F_RX_BACKLOG
+            elif self._mflags & F_RX_BACKLOG:
+                self._mflags &= ~F_RX_BACKLOG
+            ph = self.phase
+            if ph >= PH_ENABLE and ph != PH_FAILED:
+                f = can_post(st, self._sync_out, self.hb_timeout_ms, self.enable_req)
+            else:
+                f = can_post(st, 0, 0, self.enable_req)
+            self.enabled = f >= EN_BIT
+            f = self._mflags | (f & (EN_BIT - 1))
+            self.flags = f
+            self.flags_seen |= f
+        if not parts & 2:
+            return
+        # --- command: RPDO1 (controlword + target torque) to each drive, then SYNC
+        ph = self.phase
+        if ph < PH_ENABLE or ph == PH_FAILED:
+            self._sync_out = 0
+            return
+        bs = self._state
+        if bs is not None and bs() == 4:         # pyb.CAN.BUS_OFF: do not even try
+            self._sync_out = 0
+            if not self._mflags & F_BUS_OFF:
+                self.bus_off_events += 1
+            self._mflags |= F_BUS_OFF
+            self.flags |= F_BUS_OFF
+            self.flags_seen |= F_BUS_OFF
+            # what the drives did meanwhile is unknown (a lost master makes them quick-stop,
+            # 6007h): never resume with Enable operation before a fresh statusword says so
+            self.pstate[0] = PS_UNKNOWN
+            self.pstate[1] = PS_UNKNOWN
+            return
+        ok = True
+        st = self._st
+        buf = self._rpdo_buf
+        st[S_ENREQ] = self.enable_req  # a plain attribute: a property would make every store dearer
+        # both RPDO1 payloads in one kernel call; a drive off the steady state goes through
+        # the CiA 402 sequencer first (rare: bring-up, faults, disable)
+        rest = rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
+        if rest:
+            if rest & 1:
+                st[S_CWX] = self._controlword(0)
+            if rest & 2:
+                st[S_CWX + 1] = self._controlword(1)
+            rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
+        send = self._send
+        rpdo = self._rpdo
+        rpdo_id = self._rpdo_id
+        try:                           # _tx() written out (3 frames a tick)
+            send(rpdo[0], rpdo_id[0])
+        except OSError:
+            self._send_failed()
+            ok = False
+        try:
+            send(rpdo[1], rpdo_id[1])
+        except OSError:
+            self._send_failed()
+            ok = False
+        try:                           # _sync_out: 1 when this tick's SYNC went out
+            send(self._sync, COB_SYNC)
+            self._sync_out = 1
+            self.sync_count = (self.sync_count + 1) & _LIM30
+        except OSError:
+            self._sync_out = 0
+            self._send_failed()
+            ok = False
+        # the master's own heartbeat, every hb_period_ms (the drives quick-stop without it)
+        h = self._hb_t + 1
+        if h >= self.hb_period_ms:
+            h = 0
+            if self._tx(self._hb, self._hb_id):
+                self.hb_sent = (self.hb_sent + 1) & _LIM30
+            else:
+                ok = False
+        self._hb_t = h
+        if ok and self._mflags & (F_BUS_OFF | F_SEND_FAIL):   # (no store on the common path)
+            self._mflags &= ~(F_BUS_OFF | F_SEND_FAIL)
+        self.flags = self._mflags | st[S_LF] | st[S_LF + 1]   # (leg_flags, the views)
 
     def receive(self):
         """Drain up to _MAX_RX frames, then per-drive bookkeeping (loss, heartbeat, age)."""
-        self._ms = (self._ms + 1) & _LIM30   # wraps after 12 days; differences are masked
-        st = self._st
-        rx = self._rx
-        d = self._rxbuf
-        io = self._rxio
-        # the whole drain, TPDO decode included, is one kernel call (4 frames a tick); it comes
-        # back only for a drive's EMCY / heartbeat / SDO frame, which _dispatch handles
-        st[S_NRX] = 0
-        r = can_drain(st, d, rx, io)
-        while r > 0:
-            self._dispatch((r & 3) - 1, r & 0x780, r >> 12)
-            r = can_drain(st, d, rx, io)
-        n = -r
-        self.rx_frames = (self.rx_frames + n) & _LIM30
-        if n == _MAX_RX and self._any(0):
-            self.rx_backlog = (self.rx_backlog + 1) & _LIM30
-            self._mflags |= F_RX_BACKLOG
-        elif self._mflags & F_RX_BACKLOG:
-            self._mflags &= ~F_RX_BACKLOG
-        ph = self.phase
-        if ph >= PH_ENABLE and ph != PH_FAILED:
-            f = can_post(st, self._sync_out, self.hb_timeout_ms, self.enable_req)
-        else:
-            f = can_post(st, 0, 0, self.enable_req)
-        self.enabled = f >= EN_BIT
-        f = self._mflags | (f & (EN_BIT - 1))
-        self.flags = f
-        self.flags_seen |= f
+        self.tick(0, 0, 1)
 
     def _dispatch(self, leg, fn, dlc):
         """The frames of one drive other than its TPDOs (receive() decodes those itself)."""
@@ -645,69 +715,7 @@ class CanMaster:
 
     def command(self, torque_l_mNm, torque_r_mNm):
         """RPDO1 (controlword + target torque) to each drive, then SYNC."""
-        ph = self.phase
-        if ph < PH_ENABLE or ph == PH_FAILED:
-            self._sync_out = 0
-            return
-        st = self._state
-        if st is not None and st() == 4:         # pyb.CAN.BUS_OFF: do not even try
-            self._sync_out = 0
-            if not self._mflags & F_BUS_OFF:
-                self.bus_off_events += 1
-            self._mflags |= F_BUS_OFF
-            self.flags |= F_BUS_OFF
-            self.flags_seen |= F_BUS_OFF
-            # what the drives did meanwhile is unknown (a lost master makes them quick-stop,
-            # 6007h): never resume with Enable operation before a fresh statusword says so
-            self.pstate[0] = PS_UNKNOWN
-            self.pstate[1] = PS_UNKNOWN
-            return
-        ok = True
-        st = self._st
-        buf = self._rpdo_buf
-        st[S_ENREQ] = self.enable_req  # a plain attribute: a property would make every store dearer
-        # both RPDO1 payloads in one kernel call; a drive off the steady state goes through
-        # the CiA 402 sequencer first (rare: bring-up, faults, disable)
-        rest = rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
-        if rest:
-            if rest & 1:
-                st[S_CWX] = self._controlword(0)
-            if rest & 2:
-                st[S_CWX + 1] = self._controlword(1)
-            rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
-        send = self._send
-        rpdo = self._rpdo
-        rpdo_id = self._rpdo_id
-        try:                           # _tx() written out (3 frames a tick)
-            send(rpdo[0], rpdo_id[0])
-        except OSError:
-            self._send_failed()
-            ok = False
-        try:
-            send(rpdo[1], rpdo_id[1])
-        except OSError:
-            self._send_failed()
-            ok = False
-        try:                           # _sync_out: 1 when this tick's SYNC went out
-            send(self._sync, COB_SYNC)
-            self._sync_out = 1
-            self.sync_count = (self.sync_count + 1) & _LIM30
-        except OSError:
-            self._sync_out = 0
-            self._send_failed()
-            ok = False
-        # the master's own heartbeat, every hb_period_ms (the drives quick-stop without it)
-        h = self._hb_t + 1
-        if h >= self.hb_period_ms:
-            h = 0
-            if self._tx(self._hb, self._hb_id):
-                self.hb_sent = (self.hb_sent + 1) & _LIM30
-            else:
-                ok = False
-        self._hb_t = h
-        if ok and self._mflags & (F_BUS_OFF | F_SEND_FAIL):   # (no store on the common path)
-            self._mflags &= ~(F_BUS_OFF | F_SEND_FAIL)
-        self.flags = self._mflags | self.leg_flags[0] | self.leg_flags[1]
+        self.tick(torque_l_mNm, torque_r_mNm, 2)
 
     def _tx(self, buf, cob):
         try:
