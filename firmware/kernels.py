@@ -1223,6 +1223,239 @@ def read_fold(meas: ptr32, tab, mask: int, hs: ptr32) -> int:
         leg += 1
     return f
 # ---- end i13 read_fold --------------------------------------------------------------------
+# ---- i13: can_tick, the CAN master's tick in one call (10.13) ------------------------------
+@micropython.viper
+def can_tick(st: ptr32, d: ptr8, rx, io) -> int:
+    # firmware/drivers/can_drive.py can_tick_plain step for step: can_drain, can_post and
+    # rpdo_pack above written out one after the other, with the bus-state check between the
+    # last two, over the state words st (S_* there, as literals here; the post's arguments and
+    # the torques are words too: S_RUN 44, S_SYNC 45, S_HBT 46, S_T0 47, S_T1 48, S_STEP 49,
+    # S_POSTF 50, S_BL 51, S_ENREQ 42), io = (any, recv, full view of d, bus state).
+    # Returns a drive's other frame as can_drain does (> 0: Python dispatches it and calls
+    # again), else -1 (the master does not command in this phase), -2 (bus off: nothing
+    # packed), -3 (both RPDO1 payloads packed: send them) or -4 - rest (rest: the drives that
+    # need CiA 402 sequencing; st[S_STEP] = 1: the next call packs only, and returns -3).
+    # Every word read is >= 0 but the torques, sign-extended as (v ^ h) - h.
+    if st[49] == 0:
+        anyf = io[0]
+        recv = io[1]
+        mv = io[2]
+        n = st[43]
+        while n < 16:
+            if int(anyf(0)) == 0:
+                break
+            rx[3] = mv
+            recv(0, rx)
+            n += 1
+            cob = int(rx[0])
+            dlc = int(len(rx[3]))
+            node = cob & 0x7F
+            if node == st[30]:
+                leg = 0
+            elif node == st[31]:
+                leg = 1
+            else:
+                continue
+            fn = cob & 0x780
+            if fn == 0x180 and dlc >= 4:
+                sw = d[0] | (d[1] << 8)
+                st[0 + leg] = sw
+                # power_state(sw), FS §6
+                m = sw & 0x4F
+                if m == 0x00:
+                    ps = 0
+                elif m == 0x40:
+                    ps = 1
+                elif m == 0x0F:
+                    ps = 6
+                elif m == 0x08:
+                    ps = 7
+                else:
+                    m = sw & 0x6F
+                    if m == 0x21:
+                        ps = 2
+                    elif m == 0x23:
+                        ps = 3
+                    elif m == 0x27:
+                        ps = 4
+                    elif m == 0x07:
+                        ps = 5
+                    else:
+                        ps = 8
+                st[2 + leg] = ps
+                p = d[2] | (d[3] << 8)
+                if p & 0x8000:
+                    p -= 0x10000
+                lim = st[34]
+                if p > 0 - lim and p < lim:
+                    p *= st[32]
+                    den = st[33]
+                    if p >= 0:
+                        p = (p + (den >> 1)) // den
+                    else:
+                        p = 0 - ((0 - p + (den >> 1)) // den)
+                else:
+                    p = 0
+                st[4 + leg] = p
+                if dlc >= 5:
+                    m = d[4]
+                    if m & 0x80:
+                        m -= 256
+                    st[6 + leg] = m
+                st[22 + leg] = st[22 + leg] | 1
+                st[12 + leg] = 0
+            elif fn == 0x280 and dlc >= 8:
+                num = st[35]
+                den = st[36]
+                lim = st[37]
+                half = den >> 1
+                o = 0
+                while o < 8:
+                    b3 = d[o + 3]
+                    if b3 >= 0x40 and b3 < 0xC0:
+                        st[16 + leg] = st[16 + leg] | 0x0800          # F_RANGE
+                    else:
+                        hi = b3
+                        if b3 & 0x80:
+                            hi = b3 - 256
+                        v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | (hi << 24)
+                        if v > lim or v < 0 - lim:
+                            st[16 + leg] = st[16 + leg] | 0x0800
+                        else:
+                            v *= num
+                            if v >= 0:
+                                v = (v + half) // den
+                            else:
+                                v = 0 - ((half - v) // den)
+                            if o == 0:
+                                st[8 + leg] = v
+                            else:
+                                st[10 + leg] = v
+                    o += 4
+                st[22 + leg] = st[22 + leg] | 2
+            else:
+                st[43] = n
+                return (leg + 1) | fn | (dlc << 12)
+        st[43] = n
+        # the receive's backlog test (16 frames in and more waiting), then can_post
+        bl = 0
+        if n == 16:
+            if int(anyf(0)) != 0:
+                bl = 1
+        st[51] = bl
+        run = st[44]
+        sync_running = 0
+        hb_timeout = 0
+        if run != 0:
+            sync_running = st[45]
+            hb_timeout = st[46]
+        en = 0
+        if st[42] == 1:
+            en = 1
+        acc = 0
+        leg = 0
+        while leg < 2:
+            lf = st[16 + leg]
+            if sync_running:
+                got = st[22 + leg]
+                if got != 3:
+                    lost = st[18 + leg]
+                    if lost < 0x3FFFFFFF - 2:
+                        if (got & 1) == 0:
+                            lost += 1
+                        if (got & 2) == 0:
+                            lost += 1
+                        st[18 + leg] = lost
+                    lf |= 0x0008                      # F_TPDO_MISSING
+                else:
+                    lf &= ~0x0008
+            st[22 + leg] = 0
+            a = st[12 + leg]
+            if a < 0x3FFFFFFF:
+                a += 1
+                st[12 + leg] = a
+            if hb_timeout > 0:
+                h = st[14 + leg]
+                if h < 0x3FFFFFFF:
+                    h += 1
+                    st[14 + leg] = h
+                if h > hb_timeout and (lf & 0x0004) == 0:
+                    lf |= 0x0004                      # F_HEARTBEAT_LOST
+                    st[20 + leg] = st[20 + leg] + 1
+            ps = st[2 + leg]
+            if ps == 7 or ps == 6:
+                lf |= 0x0200                          # F_DRIVE_FAULT
+            else:
+                lf &= ~0x0200
+            st[16 + leg] = lf
+            if ps != 4 or (lf & 0x0604) != 0 or a > 5:
+                en = 0
+            acc |= lf
+            leg += 1
+        if en:
+            acc |= 0x1000000                          # EN_BIT
+        st[50] = acc
+        if run == 0:
+            return -1
+        bsf = io[3]
+        if int(bsf()) == 4:                           # pyb.CAN.BUS_OFF
+            return -2
+    # rpdo_pack, the torques from st[47], st[48]
+    h = 1
+    h <<= 31
+    t0 = (st[47] ^ h) - h
+    t1 = (st[48] ^ h) - h
+    buf = ptr8(io[4])
+    rest = 0
+    leg = 0
+    while leg < 2:
+        cw = st[28 + leg]
+        ps = st[2 + leg]
+        if cw == 0x10000:                         # CW_NONE
+            if st[42] != 0 and ps == 4 and st[24 + leg] == 0:
+                cw = 0x0F
+            else:
+                rest |= 1 << leg
+                leg += 1
+                continue
+        else:
+            st[28 + leg] = 0x10000
+        st[26 + leg] = cw
+        p = 0
+        if cw == 0x0F and ps == 4:
+            t = t1
+            if leg == 0:
+                t = t0
+            lim = st[40]
+            if t > lim:
+                t = lim
+            elif t < 0 - lim:
+                t = 0 - lim
+            p = t * st[38]
+            den = st[39]
+            if p >= 0:
+                p = (p + (den >> 1)) // den
+            else:
+                p = 0 - ((0 - p + (den >> 1)) // den)
+            mp = st[41]
+            if p > mp:
+                p = mp
+            elif p < 0 - mp:
+                p = 0 - mp
+        o = leg * 4
+        buf[o] = cw & 0xFF
+        buf[o + 1] = (cw >> 8) & 0xFF
+        buf[o + 2] = p & 0xFF
+        buf[o + 3] = (p >> 8) & 0xFF
+        leg += 1
+    if st[49] != 0:
+        st[49] = 0
+        return -3
+    if rest != 0:
+        st[49] = 1
+        return -4 - rest
+    return -3
+# ---- end i13 can_tick ---------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -1241,6 +1474,7 @@ enc_read = None
 sd_put = None       # i13log (10.11)
 drive_fold = None
 read_fold = None    # 10.13
+can_tick = None
 
 if HAVE_VIPER:
     try:
@@ -1271,4 +1505,5 @@ if HAVE_VIPER:
     sd_put = _ns["sd_put"]          # i13log (10.11)
     drive_fold = _ns["drive_fold"]
     read_fold = _ns["read_fold"]
+    can_tick = _ns["can_tick"]
     _ns = None

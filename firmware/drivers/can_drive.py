@@ -206,7 +206,16 @@ S_CMD_LIM = const(40)
 S_MAXP = const(41)
 S_ENREQ = const(42)     # enable_req, copied in by command() (rpdo_pack reads it)
 S_NRX = const(43)       # frames drained in this receive()
-S_WORDS = const(44)
+# can_tick's words (tick(): receive() and command() in one kernel call, 10.13)
+S_RUN = const(44)       # 1 when the phase commands the drives (PH_ENABLE.., not PH_FAILED)
+S_SYNC = const(45)      # 1 when the last tick's SYNC went out (can_post's sync_running)
+S_HBT = const(46)       # hb_timeout_ms, copied in by tick()
+S_T0 = const(47)        # the torques of this tick, mN·m (signed)
+S_T1 = const(48)
+S_STEP = const(49)      # 1: the next can_tick call only packs (after the CiA 402 sequencer)
+S_POSTF = const(50)     # can_post's result (leg flags ORed, EN_BIT)
+S_BL = const(51)        # 1: 16 frames drained and more waiting (the backlog)
+S_WORDS = const(52)
 CW_NONE = const(0x10000)   # S_CWX: no sequencer decision, the kernel takes the steady state
 EN_BIT = const(0x1000000)  # can_post's result: all drives enabled (above every flag bit)
 
@@ -400,7 +409,47 @@ def rpdo_pack_plain(st, t0, t1, buf):
     return rest
 
 
+# can_tick's results besides a frame to dispatch (> 0)
+_TK_IDLE = const(-1)     # the phase does not command the drives
+_TK_BUS_OFF = const(-2)  # the controller is bus-off: nothing packed
+_TK_SEND = const(-3)     # both RPDO1 payloads packed
+
+
+def can_tick_plain(st, d, rx, io):
+    """CanMaster.tick()'s kernel work in one call: can_drain_plain (io = (any, recv, full view
+    of d, bus state, RPDO1 buffer)); when the FIFO is done, the backlog test (S_BL),
+    can_post_plain with the words S_SYNC / S_HBT (0, 0 unless S_RUN) and S_ENREQ (its result
+    in S_POSTF), the bus-state check, and rpdo_pack_plain with the torques S_T0 / S_T1.
+    Returns a drive's other frame (> 0, as can_drain_plain; called again after _dispatch),
+    _TK_IDLE (no command in this phase), _TK_BUS_OFF, _TK_SEND, or -4 - rest (drives that
+    need the CiA 402 sequencer; S_STEP = 1: the next call packs only and returns _TK_SEND).
+    Plain twin of kernels.can_tick."""
+    if st[S_STEP] == 0:
+        r = can_drain_plain(st, d, rx, io)
+        if r > 0:
+            return r
+        st[S_BL] = 1 if st[S_NRX] == _MAX_RX and io[0](0) else 0
+        run = st[S_RUN]
+        if run:
+            st[S_POSTF] = can_post_plain(st, st[S_SYNC], st[S_HBT], st[S_ENREQ])
+        else:
+            st[S_POSTF] = can_post_plain(st, 0, 0, st[S_ENREQ])
+        if not run:
+            return _TK_IDLE
+        if io[3]() == 4:
+            return _TK_BUS_OFF
+    rest = rpdo_pack_plain(st, st[S_T0], st[S_T1], io[4])
+    if st[S_STEP]:
+        st[S_STEP] = 0
+        return _TK_SEND
+    if rest:
+        st[S_STEP] = 1
+        return -4 - rest
+    return _TK_SEND
+
+
 can_drain = _K.can_drain or can_drain_plain
+can_tick = _K.can_tick or can_tick_plain
 can_post = _K.can_post or can_post_plain
 rpdo_pack = _K.rpdo_pack or rpdo_pack_plain
 
@@ -434,6 +483,10 @@ class CanMaster:
         mv = memoryview(self._rpdo_buf)
         self._rpdo = [mv[0:4], mv[4:8]]
         self._rpdo_id = array("i", [COB_RPDO1 + node_ids[0], COB_RPDO1 + node_ids[1]])
+        # can_tick's callables and buffers: any, recv, the receive view, the bus state (int()
+        # reads 0, never BUS_OFF, where the adapter has no state()), the RPDO1 payloads
+        self._tio = (can.any, can.recv, self._rxmv, self._state if self._state is not None
+                     else int, self._rpdo_buf)
         self._sync = bytearray(0)
         # heartbeat producer of the master (FS §3): the drives' 1016h consumer watches it
         self._hb = bytearray(1)
@@ -488,7 +541,6 @@ class CanMaster:
         self.bus_off_events = 0
         self.rx_frames = 0
         self.rx_backlog = 0
-        self._sync_out = 0
         self._ms = 0
         # scaling (recomputed in start() from 6076h)
         self.rated_mNm = RATED_OUTPUT_mNm // gear
@@ -535,73 +587,56 @@ class CanMaster:
         st[S_MAXP] = self._max_permille
 
     # ------------------------------------------------------------------ tick
-    def tick(self, torque_l_mNm, torque_r_mNm, parts=3):
-        """The tick: receive() (parts bit 0) then command() (bit 1), in one call (the two
-        halves written out here: two Python calls a tick fewer, docs/performance.md 10.13)."""
-        if parts & 1:
-            # --- receive: drain up to _MAX_RX frames, then per-drive bookkeeping (loss,
-            # heartbeat, age)
-            self._ms = (self._ms + 1) & _LIM30   # wraps after 12 days; differences masked
-            st = self._st
-            rx = self._rx
-            d = self._rxbuf
-            io = self._rxio
-            # the whole drain, TPDO decode included, is one kernel call (4 frames a tick); it
-            # comes back only for a drive's EMCY / heartbeat / SDO frame (_dispatch)
-            st[S_NRX] = 0
-            r = can_drain(st, d, rx, io)
-            while r > 0:
-                self._dispatch((r & 3) - 1, r & 0x780, r >> 12)
-                r = can_drain(st, d, rx, io)
-            n = -r
-            self.rx_frames = (self.rx_frames + n) & _LIM30
-            if n == _MAX_RX and self._any(0):
-                self.rx_backlog = (self.rx_backlog + 1) & _LIM30
-                self._mflags |= F_RX_BACKLOG
-            elif self._mflags & F_RX_BACKLOG:
-                self._mflags &= ~F_RX_BACKLOG
-            ph = self.phase
-            if ph >= PH_ENABLE and ph != PH_FAILED:
-                f = can_post(st, self._sync_out, self.hb_timeout_ms, self.enable_req)
-            else:
-                f = can_post(st, 0, 0, self.enable_req)
-            self.enabled = f >= EN_BIT
-            f = self._mflags | (f & (EN_BIT - 1))
-            self.flags = f
-            self.flags_seen |= f
-        if not parts & 2:
-            return
-        # --- command: RPDO1 (controlword + target torque) to each drive, then SYNC
-        ph = self.phase
-        if ph < PH_ENABLE or ph == PH_FAILED:
-            self._sync_out = 0
-            return
-        bs = self._state
-        if bs is not None and bs() == 4:         # pyb.CAN.BUS_OFF: do not even try
-            self._sync_out = 0
-            if not self._mflags & F_BUS_OFF:
-                self.bus_off_events += 1
-            self._mflags |= F_BUS_OFF
-            self.flags |= F_BUS_OFF
-            self.flags_seen |= F_BUS_OFF
-            # what the drives did meanwhile is unknown (a lost master makes them quick-stop,
-            # 6007h): never resume with Enable operation before a fresh statusword says so
-            self.pstate[0] = PS_UNKNOWN
-            self.pstate[1] = PS_UNKNOWN
-            return
-        ok = True
+    def tick(self, torque_l_mNm, torque_r_mNm):
+        """receive() then command() (the methods below), in one kernel call on the common path
+        (can_tick: the drain with the TPDO decode, the per-drive bookkeeping, the bus-state
+        check and both RPDO1 payloads; docs/performance.md 10.13): the same frames, the same
+        state and the same sends, with one Python call and a third of the glue."""
+        self._ms = (self._ms + 1) & _LIM30   # wraps after 12 days; differences are masked
         st = self._st
-        buf = self._rpdo_buf
-        st[S_ENREQ] = self.enable_req  # a plain attribute: a property would make every store dearer
-        # both RPDO1 payloads in one kernel call; a drive off the steady state goes through
-        # the CiA 402 sequencer first (rare: bring-up, faults, disable)
-        rest = rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
-        if rest:
+        ph = self.phase
+        st[S_RUN] = 1 if ph >= PH_ENABLE and ph != PH_FAILED else 0
+        st[S_HBT] = self.hb_timeout_ms
+        st[S_ENREQ] = self.enable_req  # a plain attribute: a property would make stores dearer
+        st[S_T0] = torque_l_mNm
+        st[S_T1] = torque_r_mNm
+        st[S_NRX] = 0
+        d = self._rxbuf
+        rx = self._rx
+        io = self._tio
+        # the receive: the drain comes back only for a drive's EMCY / heartbeat / SDO frame
+        r = can_tick(st, d, rx, io)
+        while r > 0:
+            self._dispatch((r & 3) - 1, r & 0x780, r >> 12)
+            r = can_tick(st, d, rx, io)
+        self.rx_frames = (self.rx_frames + st[S_NRX]) & _LIM30
+        if st[S_BL]:
+            self.rx_backlog = (self.rx_backlog + 1) & _LIM30
+            self._mflags |= F_RX_BACKLOG
+        elif self._mflags & F_RX_BACKLOG:
+            self._mflags &= ~F_RX_BACKLOG
+        f = st[S_POSTF]
+        self.enabled = f >= EN_BIT
+        f = self._mflags | (f & (EN_BIT - 1))
+        self.flags = f
+        self.flags_seen |= f
+        # the command: RPDO1 (controlword + target torque) to each drive, then SYNC
+        if r == _TK_IDLE:
+            st[S_SYNC] = 0
+            return
+        if r == _TK_BUS_OFF:            # pyb.CAN.BUS_OFF: do not even try
+            self._bus_off()
+            return
+        if r != _TK_SEND:
+            # a drive off the steady state goes through the CiA 402 sequencer first (rare:
+            # bring-up, faults, disable), then the kernel packs again
+            rest = -4 - r
             if rest & 1:
                 st[S_CWX] = self._controlword(0)
             if rest & 2:
                 st[S_CWX + 1] = self._controlword(1)
-            rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
+            can_tick(st, d, rx, io)
+        ok = True
         send = self._send
         rpdo = self._rpdo
         rpdo_id = self._rpdo_id
@@ -615,12 +650,12 @@ class CanMaster:
         except OSError:
             self._send_failed()
             ok = False
-        try:                           # _sync_out: 1 when this tick's SYNC went out
+        try:                           # st[S_SYNC]: 1 when this tick's SYNC went out
             send(self._sync, COB_SYNC)
-            self._sync_out = 1
+            st[S_SYNC] = 1
             self.sync_count = (self.sync_count + 1) & _LIM30
         except OSError:
-            self._sync_out = 0
+            st[S_SYNC] = 0
             self._send_failed()
             ok = False
         # the master's own heartbeat, every hb_period_ms (the drives quick-stop without it)
@@ -638,7 +673,34 @@ class CanMaster:
 
     def receive(self):
         """Drain up to _MAX_RX frames, then per-drive bookkeeping (loss, heartbeat, age)."""
-        self.tick(0, 0, 1)
+        self._ms = (self._ms + 1) & _LIM30   # wraps after 12 days; differences are masked
+        st = self._st
+        rx = self._rx
+        d = self._rxbuf
+        io = self._rxio
+        # the whole drain, TPDO decode included, is one kernel call (4 frames a tick); it comes
+        # back only for a drive's EMCY / heartbeat / SDO frame, which _dispatch handles
+        st[S_NRX] = 0
+        r = can_drain(st, d, rx, io)
+        while r > 0:
+            self._dispatch((r & 3) - 1, r & 0x780, r >> 12)
+            r = can_drain(st, d, rx, io)
+        n = -r
+        self.rx_frames = (self.rx_frames + n) & _LIM30
+        if n == _MAX_RX and self._any(0):
+            self.rx_backlog = (self.rx_backlog + 1) & _LIM30
+            self._mflags |= F_RX_BACKLOG
+        elif self._mflags & F_RX_BACKLOG:
+            self._mflags &= ~F_RX_BACKLOG
+        ph = self.phase
+        if ph >= PH_ENABLE and ph != PH_FAILED:
+            f = can_post(st, st[S_SYNC], self.hb_timeout_ms, self.enable_req)
+        else:
+            f = can_post(st, 0, 0, self.enable_req)
+        self.enabled = f >= EN_BIT
+        f = self._mflags | (f & (EN_BIT - 1))
+        self.flags = f
+        self.flags_seen |= f
 
     def _dispatch(self, leg, fn, dlc):
         """The frames of one drive other than its TPDOs (receive() decodes those itself)."""
@@ -715,7 +777,72 @@ class CanMaster:
 
     def command(self, torque_l_mNm, torque_r_mNm):
         """RPDO1 (controlword + target torque) to each drive, then SYNC."""
-        self.tick(torque_l_mNm, torque_r_mNm, 2)
+        ph = self.phase
+        if ph < PH_ENABLE or ph == PH_FAILED:
+            self._st[S_SYNC] = 0
+            return
+        st = self._state
+        if st is not None and st() == 4:         # pyb.CAN.BUS_OFF: do not even try
+            self._bus_off()
+            return
+        ok = True
+        st = self._st
+        buf = self._rpdo_buf
+        st[S_ENREQ] = self.enable_req  # a plain attribute: a property would make every store dearer
+        # both RPDO1 payloads in one kernel call; a drive off the steady state goes through
+        # the CiA 402 sequencer first (rare: bring-up, faults, disable)
+        rest = rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
+        if rest:
+            if rest & 1:
+                st[S_CWX] = self._controlword(0)
+            if rest & 2:
+                st[S_CWX + 1] = self._controlword(1)
+            rpdo_pack(st, torque_l_mNm, torque_r_mNm, buf)
+        send = self._send
+        rpdo = self._rpdo
+        rpdo_id = self._rpdo_id
+        try:                           # _tx() written out (3 frames a tick)
+            send(rpdo[0], rpdo_id[0])
+        except OSError:
+            self._send_failed()
+            ok = False
+        try:
+            send(rpdo[1], rpdo_id[1])
+        except OSError:
+            self._send_failed()
+            ok = False
+        try:                           # st[S_SYNC]: 1 when this tick's SYNC went out
+            send(self._sync, COB_SYNC)
+            st[S_SYNC] = 1
+            self.sync_count = (self.sync_count + 1) & _LIM30
+        except OSError:
+            st[S_SYNC] = 0
+            self._send_failed()
+            ok = False
+        # the master's own heartbeat, every hb_period_ms (the drives quick-stop without it)
+        h = self._hb_t + 1
+        if h >= self.hb_period_ms:
+            h = 0
+            if self._tx(self._hb, self._hb_id):
+                self.hb_sent = (self.hb_sent + 1) & _LIM30
+            else:
+                ok = False
+        self._hb_t = h
+        if ok and self._mflags & (F_BUS_OFF | F_SEND_FAIL):   # (no store on the common path)
+            self._mflags &= ~(F_BUS_OFF | F_SEND_FAIL)
+        self.flags = self._mflags | self.leg_flags[0] | self.leg_flags[1]
+
+    def _bus_off(self):
+        self._st[S_SYNC] = 0
+        if not self._mflags & F_BUS_OFF:
+            self.bus_off_events += 1
+        self._mflags |= F_BUS_OFF
+        self.flags |= F_BUS_OFF
+        self.flags_seen |= F_BUS_OFF
+        # what the drives did meanwhile is unknown (a lost master makes them quick-stop,
+        # 6007h): never resume with Enable operation before a fresh statusword says so
+        self.pstate[0] = PS_UNKNOWN
+        self.pstate[1] = PS_UNKNOWN
 
     def _tx(self, buf, cob):
         try:

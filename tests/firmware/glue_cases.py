@@ -265,3 +265,126 @@ def compare_read_fold(n, seed, fold):
         if not okr:
             bad_ref += 1
     return n, bad, bad_ref, neg
+
+
+# ---- 10.13: can_tick (CanMaster.tick's drain + post + bus state + pack in one call) ----------
+_CWS = (0x0000, 0x0002, 0x0006, 0x0007, 0x000F, 0x0080)
+_TQ_EDGES = (0, 1, -1, 41900, -41900, 152000, -152000, 152001, -152001, 2147483647,
+             -2147483647, -2147483648, 4190, -4190, 2095, -2095, 209, -210)
+
+
+def _tick_frames(rng, k):
+    # k frames (cob, dlc, data) of the two known nodes (5, 6) and unknown ones: TPDO1 / TPDO2 /
+    # EMCY / heartbeat / SDO / RPDO / SYNC, every dlc, edge bytes
+    fns = (0x180, 0x280, 0x180, 0x280, 0x080, 0x700, 0x580, 0x200, 0x000)
+    nodes = (5, 6, 5, 6, 7, 0, 0x7F)
+    edge = (0x00, 0xFF, 0x80, 0x7F, 0x3F, 0x40, 0xBF, 0xC0, 0x01, 0x37, 0x27)
+    out = []
+    for _ in range(k):
+        cob = fns[rng.below(len(fns))] | nodes[rng.below(len(nodes))]
+        dlc = 8 if rng.below(4) else rng.below(9)
+        d = bytearray(8)
+        for j in range(8):
+            d[j] = edge[rng.below(len(edge))] if rng.below(2) else rng.below(256)
+        out.append((cob, dlc, d))
+    return out
+
+
+class _State:
+    def __init__(self):
+        self.v = 0
+
+    def get(self):
+        return self.v
+
+
+def compare_can_tick(n, seed, kern):
+    """n rounds of can_tick: kern (the kernel, or the twin) against can_drive.can_tick_plain,
+    each side with its own FakeCAN fed the same frames (0..24 a round: the 16-frame limit and
+    the backlog test), random per-drive words in the tick's ranges, every phase / sync /
+    heartbeat-timeout / enable_req word, torques at the edges and beyond, the bus state
+    BUS_OFF at times, and for a result -4 - rest the CiA 402 controlword the caller would set
+    (then the second call).  Every result, the bytes of every frame handed back, every state
+    word and the RPDO1 buffer must agree.  Returns (rounds, mismatches, a bitmask of the
+    results seen: 1 dispatch, 2 idle, 4 bus off, 8 send, 16 rest)."""
+    from hil_bench.stand_ins.chips.stub_cia402 import FakeCAN
+
+    rng = Lcg(seed)
+    sides = []
+    for k in range(2):
+        m = CAN.CanMaster(_Bus(), (5, 6))
+        can = FakeCAN(depth=32)
+        d = bytearray(8)
+        mv = memoryview(d)
+        bs = _State()
+        buf = bytearray(8)
+        sides.append((m._st, m, can, d, [0, False, 0, mv], (can.any, can.recv, mv, bs.get, buf),
+                      bs, buf))
+    bad = 0
+    seen = 0
+    rated = 419
+    for i in range(n):
+        if i % 100 == 0:
+            rated = (419, 1, 7, 1000, 32767)[(i // 100) % 5]
+            for s in sides:
+                s[1]._set_scaling(rated)
+        w = {}
+        for leg in (0, 1):
+            w[CAN.S_PS + leg] = rng.below(9) if rng.below(4) == 0 else CAN.PS_OPERATION_ENABLED
+            w[CAN.S_LF + leg] = rng.below(0x40000) if rng.below(4) == 0 else 0
+            w[CAN.S_GOT + leg] = rng.below(4)
+            w[CAN.S_AGE + leg] = (0x3FFFFFFF, 0x3FFFFFFE)[rng.below(2)] if rng.below(30) == 0 \
+                else rng.below(8)
+            w[CAN.S_HBA + leg] = (0x3FFFFFFF, 0x3FFFFFFE)[rng.below(2)] if rng.below(30) == 0 \
+                else rng.below(200)
+            w[CAN.S_LOST + leg] = 0x3FFFFFFF - rng.below(4) if rng.below(30) == 0 \
+                else rng.below(1000)
+            w[CAN.S_HBL + leg] = rng.below(5)
+            w[CAN.S_FR + leg] = rng.below(3) if rng.below(8) == 0 else 0
+            w[CAN.S_CWX + leg] = _CWS[rng.below(6)] if rng.below(8) == 0 else CAN.CW_NONE
+        w[CAN.S_RUN] = 0 if rng.below(6) == 0 else 1
+        w[CAN.S_SYNC] = rng.below(2)
+        w[CAN.S_HBT] = (0, 150, 150, 1, rng.below(300))[rng.below(5)]
+        w[CAN.S_ENREQ] = (0, 1, 1, 1, 2)[rng.below(5)]
+        for t in (CAN.S_T0, CAN.S_T1):
+            w[t] = _TQ_EDGES[rng.below(len(_TQ_EDGES))] if rng.below(2) else \
+                rng.i32() >> rng.below(24)
+        w[CAN.S_NRX] = 0 if rng.below(4) else rng.below(17)
+        w[CAN.S_STEP] = 0
+        frames = _tick_frames(rng, rng.below(25))
+        bus = 4 if rng.below(8) == 0 else 0
+        cws = (_CWS[rng.below(6)], _CWS[rng.below(6)])
+        outs = []
+        for st, m, can, d, rx, io, bs, buf in sides:
+            for j in w:
+                st[j] = w[j]
+            for cob, dlc, data in frames:
+                can.deliver(cob, data, dlc)
+            bs.v = bus
+            out = []
+            f = kern if len(outs) == 0 else CAN.can_tick_plain
+            r = f(st, d, rx, io)
+            while r > 0:
+                out.append(r)
+                out.append(bytes(d[:r >> 12]))
+                r = f(st, d, rx, io)
+            out.append(r)
+            if r <= -4:
+                rest = -4 - r
+                if rest & 1:
+                    st[CAN.S_CWX] = cws[0]
+                if rest & 2:
+                    st[CAN.S_CWX + 1] = cws[1]
+                out.append(f(st, d, rx, io))
+            while can.count:                      # the frames beyond 16: not the next round's
+                rx[3] = io[2]
+                can.recv(0, rx)
+            outs.append(out)
+        a, b = sides[0], sides[1]
+        if outs[0] != outs[1] or list(a[0]) != list(b[0]) or a[7] != b[7]:
+            bad += 1
+        r = outs[1]
+        for x in r:
+            if isinstance(x, int):
+                seen |= 1 if x > 0 else 2 if x == -1 else 4 if x == -2 else 8 if x == -3 else 16
+    return n, bad, seen

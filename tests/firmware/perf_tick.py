@@ -1494,6 +1494,13 @@ def kernels_equal():
             import glue_cases
         n, bad, bad_ref, neg = glue_cases.compare_read_fold(1500, 1, K.read_fold)
         out["read_fold"] = [n, bad + bad_ref, neg]     # neg: cases left for the full path
+    if K.can_tick is not None:
+        try:
+            from tests.firmware import glue_cases
+        except ImportError:
+            import glue_cases
+        n, bad, seen = glue_cases.compare_can_tick(1500, 1, K.can_tick)
+        out["can_tick"] = [n, bad, seen]               # seen: 31 = every kind of result
     return out
 
 

@@ -389,3 +389,72 @@ def test_tpdo2_scaling_and_range_over_many_values():
             else:
                 assert m.leg_flags[leg] & C.F_RANGE, v
                 assert m.pos_mdeg[leg] == keep_p, v
+
+
+def test_tick_equals_receive_then_command():
+    # tick() is receive() + command() in one kernel call (can_tick, docs/performance.md 10.13):
+    # two masters, one ticked, one driven through the two halves, on the same scripted bus
+    # (bring-up, torques at and beyond the limits, TPDO loss, heartbeat loss, an EMCY fault and
+    # its reset, bus-off, send failures, a backlog of frames, a drive reboot, disable / enable)
+    # must send the same frames and keep the same state, tick by tick.
+    rigs = (rig(), rig())
+    for can, drives, m in rigs:
+        can.record = True
+
+    def both(k, tl, tr):
+        (ca, da, ma), (cb, db, mb) = rigs
+        ma.tick(tl, tr)
+        mb.receive()
+        mb.command(tl, tr)
+        for can, drives, m in rigs:
+            drives[0].tick_ms()
+            drives[1].tick_ms()
+        assert ca.log == cb.log, k
+        ca.log = []
+        cb.log = []
+        # every word but tick()'s own inputs and results (S_RUN, S_HBT, S_T0/1, S_POSTF, S_BL)
+        # and S_ENREQ (enable_req, copied in by both before each use; command() skips the copy
+        # in a phase that sends nothing)
+        keep = [i for i in range(C.S_RUN) if i != C.S_ENREQ] + [C.S_SYNC, C.S_STEP]
+        assert [ma._st[i] for i in keep] == [mb._st[i] for i in keep], k
+        assert ma._st[C.S_STEP] == 0, k
+        for name in ("flags", "flags_seen", "enabled", "rx_frames", "rx_backlog", "sync_count",
+                     "send_errors", "bus_off_events", "hb_sent", "_mflags", "phase"):
+            assert getattr(ma, name) == getattr(mb, name), (k, name)
+        assert list(ma.nmt) == list(mb.nmt) and list(ma.emcy_code) == list(mb.emcy_code), k
+
+    events = {
+        400: lambda c, d, m: setattr(d[0], "drop", 3),
+        450: lambda c, d, m: setattr(d[1], "heartbeat_on", False),
+        700: lambda c, d, m: setattr(d[1], "heartbeat_on", True),
+        800: lambda c, d, m: d[0].emcy(0x2310, 0x03),
+        830: lambda c, d, m: m.fault_reset(),
+        870: lambda c, d, m: setattr(d[0], "fault_active", False),
+        871: lambda c, d, m: m.fault_reset(),
+        900: lambda c, d, m: setattr(c, "bus_off", True),
+        903: lambda c, d, m: setattr(c, "bus_off", False),
+        950: lambda c, d, m: setattr(c, "fail_send", True),
+        952: lambda c, d, m: setattr(c, "fail_send", False),
+        1000: lambda c, d, m: [c.deliver(0x700 + 9, b"\x05", 1) for _ in range(20)],
+        1050: lambda c, d, m: d[1]._boot(),
+        1100: lambda c, d, m: m.restart(),
+        1200: lambda c, d, m: m.disable(),
+        1300: lambda c, d, m: m.enable(),
+    }
+    seen_enabled = 0
+    for k in range(1500):
+        if k in events:
+            for can, drives, m in rigs:
+                events[k](can, drives, m)
+        for can, drives, m in rigs:
+            if k < 1500 and m.phase != C.PH_RUNNING and m.phase != C.PH_FAILED:
+                m.start()
+            elif m.phase == C.PH_RUNNING and not m.enable_req and not (1200 <= k < 1300):
+                m.enable()
+        t = ((k * 37) % 4001 - 2000) * 40       # +-80 N·m: beyond the limits too
+        both(k, t, -t)
+        seen_enabled += rigs[0][2].enabled
+    m = rigs[0][2]
+    assert seen_enabled > 800 and m.bus_off_events == 1 and m.send_errors >= 3
+    assert m.lost_tpdo[0] >= 3 and m.hb_lost_events[1] == 1 and m.rx_backlog >= 1
+    assert m.enabled and m.phase == C.PH_RUNNING        # up again after the restart

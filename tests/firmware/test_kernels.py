@@ -834,3 +834,21 @@ def test_read_fold_twin_against_the_old_read_and_viper_equals_plain():
         n, bad, bad_ref, neg = glue_cases.compare_read_fold(1500, seed, fold)
         assert bad == 0 and bad_ref == 0, (seed, bad, bad_ref)
         assert 100 < neg < n - 100, neg          # both the early returns and the folds
+
+
+def test_can_tick_viper_equals_plain():
+    # CanMaster.tick's kernel work in one call (docs/performance.md 10.13): random per-drive
+    # words, frames (the 16-frame limit and the backlog), phases, bus-off, torques at the edges,
+    # the CiA 402 second call; the kernel against can_tick_plain (without viper: the twin
+    # against itself; tests/firmware/test_can_drive.py checks tick() against receive() +
+    # command() on a scripted bus)
+    import glue_cases
+    from firmware.drivers import can_drive as CAN
+
+    assert (K.can_tick is not None) == HAVE_VIPER
+    assert CAN.can_tick is (K.can_tick or CAN.can_tick_plain)
+    kern = K.can_tick or CAN.can_tick_plain
+    for seed in (1, 2):
+        n, bad, seen = glue_cases.compare_can_tick(1500, seed, kern)
+        assert bad == 0, (seed, bad)
+        assert seen == 31, seen                 # every kind of result
