@@ -100,8 +100,6 @@ def build():
     uart = machine.UART(BLE_UART, 115200)
     pilot_uart = machine.UART(PILOT_UART, 115200) if PILOT_UART is not None else None
     link = BleLink(uart, hw, auth=auth, pilot_uart=pilot_uart)
-    hw.link = link
-    hw._pop = link.pop_event
-    hw._link_tick = link.tick
+    hw.set_link(link)
     wired = BleLink(machine.UART(WIRED_UART, 115200), hw, auth=auth, wired=True)
     return hw, store, wired

@@ -429,7 +429,7 @@ class DriverHw:
             # DIAG frames (every DIAG_PERIOD reads) spread over different ticks
             encoders[i].stagger(i * 12)
         self._last_state = -1
-        self._last_event = 0
+        self.last_event = 0            # the last event pop_event() returned (the log record's)
         self._ticks_us = ticks_us
         # The supervisor's deadline check reads the tick time from this clock: the same one as
         # the log on a board; the bench passes its virtual firmware clock, so host noise (GC,
@@ -449,8 +449,11 @@ class DriverHw:
         self._drive_tick = drives.tick
         self._sd_append = sdlog.append
         self._imu_poll = imu.poll
-        self._pop = link.pop_event if link is not None else None
-        self._link_tick = link.tick if link is not None else None
+        self._pop = None
+        self._link_tick = None
+        self._ev_src = self            # whose last_event the log record takes (set_link)
+        if link is not None:
+            self.set_link(link)
         self._bat_tick = battery.tick if battery is not None else None
         # the log record: gathered from meas[] / out[] and stored in the SD ring in one call
         # (sdlog.sd_put: the viper kernel or its plain twin); SdLog.append where it returns 0
@@ -469,17 +472,30 @@ class DriverHw:
         self._rf_tab = tuple(t)
         self._read_fold = _K.read_fold or read_fold_plain
 
+    def set_link(self, link):
+        """The BLE link (a BleLink: the pilot's events, its tick, the app handler's link).
+        Call before the Loop is built: the loop then takes the link's pop_event() itself (an
+        instance attribute shadows the method below: one Python call a tick fewer), and the
+        log record takes the event from the link's last_event."""
+        self.link = link
+        self._pop = link.pop_event
+        self._link_tick = link.tick
+        if hasattr(link, "last_event"):
+            self.pop_event = link.pop_event
+            self._ev_src = link
+
     def attach(self, loop):
         self.loop = loop
         self._log_src = (loop.meas, loop.out, _LOG_MAP)
 
     # ------------------------------------------------------------------ tick side
     def pop_event(self):
+        # (without set_link(), or for a link poked into _pop: the event is recorded here)
         if self._pop is None:
             return 0
         ev = self._pop()
         if ev:
-            self._last_event = ev
+            self.last_event = ev
         return ev
 
     def read(self, meas):
@@ -652,10 +668,11 @@ class DriverHw:
         r[_SD_I_TICK_US] = self.tick_us
         link = self.link
         r[_SD_I_BUTTONS] = link.held if link is not None else 0
-        e = self._last_event
+        es = self._ev_src
+        e = es.last_event
         r[_SD_I_EVENT] = e
         if e:
-            self._last_event = 0
+            es.last_event = 0
         # supervisor faults_word() written out (docs/safety.md "Log word"): no call per tick
         sup = loop.sup
         r[_SD_I_FAULTS] = (sup.trips | (sup.warn_seen << _SV_WARN_SHIFT)

@@ -42,6 +42,8 @@ _EV_RING = const(16)
 _EV_MASK = const(15)
 _MS_MASK = const(0x3FFFFFFF)
 PILOT_AGE_NEVER = const(1000000000)   # pilot_age_ms before the first pilot frame
+_PILOT_TIMEOUT_MS = const(600)        # protocol.PILOT_TIMEOUT_MS (a const copy for tick(): a
+                                      # module attribute is two lookups; checked below)
 _RX_CHUNK = const(64)
 
 
@@ -55,6 +57,10 @@ def merge_pairs(values, pairs):
     for pid, v in pairs:
         out[pid] = v
     return out
+
+
+if _PILOT_TIMEOUT_MS != P.PILOT_TIMEOUT_MS:
+    raise ImportError("ble: _PILOT_TIMEOUT_MS is out of date")
 
 
 class BleLink:
@@ -84,6 +90,8 @@ class BleLink:
         self.pilot_age_ms = PILOT_AGE_NEVER
         self.pilot_ok = 0
         self.held = 0                 # buttons held, as seen by the tick (protocol HELD_*)
+        self.last_event = 0           # the last event pop_event() returned (the log record's
+                                      # event field: DriverHw.log reads and clears it)
         self._release_due = 0
         self.pilot_timeouts = 0
         # background-owned pilot state
@@ -141,7 +149,7 @@ class BleLink:
         if a < PILOT_AGE_NEVER:
             a += 1
             self.pilot_age_ms = a
-        if a >= P.PILOT_TIMEOUT_MS:
+        if a >= _PILOT_TIMEOUT_MS:
             if self.pilot_ok:
                 self.pilot_ok = 0
                 self.pilot_timeouts += 1
@@ -156,9 +164,11 @@ class BleLink:
             if r & P.HELD_FWD:
                 self._release_due = r & ~P.HELD_FWD
                 self.held &= ~P.HELD_FWD
+                self.last_event = P.EV_FWD_RELEASE
                 return P.EV_FWD_RELEASE
             self._release_due = 0
             self.held &= ~P.HELD_BACK
+            self.last_event = P.EV_BACK_RELEASE
             return P.EV_BACK_RELEASE
         t = self._ev_tail
         if t == self._ev_head:
@@ -173,6 +183,8 @@ class BleLink:
             self.held |= P.HELD_BACK
         elif e == P.EV_BACK_RELEASE:
             self.held &= ~P.HELD_BACK
+        if e:
+            self.last_event = e
         return e
 
     # ================================================================== background side
