@@ -63,10 +63,16 @@ SLOT_KNEE_ENC_R = const(2)   # slots 2, 7: right knee encoder, 200 Hz
 SLOT_CLUTCH_L = const(3)     # slot 3: resting left clutch poll, 100 Hz
 SLOT_SLOW = const(4)         # slot 4: battery age, SD-log and pilot-link flags, 100 Hz
 SLOT_CLUTCH_R = const(8)     # slot 8: resting right clutch poll, 100 Hz
-# slot 9: free.  The table as data (slot -> work), for the test and the docs:
+# slot 9: the hip encoders' interleaved DIAG reads (the knees' come in their own slots).  A hip
+# encoder is read every tick and its DIAG frame comes every DIAG_PERIOD = 50 reads, a multiple of
+# the frame: its stagger fixes the slot it falls in.  With the hips at 0 and 12 (i * 12, before
+# 10.13) the left hip's DIAG read fell in slot 0, on the IMU packet: those ticks were the
+# session's dearest 1 %.  Hips: slot 9, 10 ticks apart; knees (read in their slots): as before.
+_DIAG_STAGGER = (9, 19, 24, 36)
+# The table as data (slot -> work), for the test and the docs:
 SLOTS = (
     (0, "imu"), (1, "knee_enc_l"), (2, "knee_enc_r"), (3, "clutch_l"), (4, "slow"),
-    (5, "imu"), (6, "knee_enc_l"), (7, "knee_enc_r"), (8, "clutch_r"), (9, "free"),
+    (5, "imu"), (6, "knee_enc_l"), (7, "knee_enc_r"), (8, "clutch_r"), (9, "hip_diag"),
 )
 
 # Local copies of the other modules' constants used by the tick side: on MicroPython a
@@ -426,8 +432,9 @@ class DriverHw:
         self._hs[HS_IMU] = _SV_SF_IMU
         imu.poll_ms = _HALF_FRAME      # the IMU is polled every 5 ms: its ages count ms
         for i in range(4):
-            # DIAG frames (every DIAG_PERIOD reads) spread over different ticks
-            encoders[i].stagger(i * 12)
+            # DIAG frames (every DIAG_PERIOD reads) spread over different ticks, the hips'
+            # in the free slot (_DIAG_STAGGER)
+            encoders[i].stagger(_DIAG_STAGGER[i])
         self._last_state = -1
         self.last_event = 0            # the last event pop_event() returned (the log record's)
         self._ticks_us = ticks_us

@@ -709,6 +709,9 @@ def time_drivers(costs, repeats):
             stub = stub_l
         sm = _fw_summaries(raw, stub)
         sm["worst_ticks"] = _worst(raw, stub, 16)
+        if SESSION is not DEFAULT_SESSION:
+            # the short session: its dearest 2 % (the p99's neighbourhood), to locate them
+            sm["top_ticks"] = _worst(raw, stub, n // 50)
         sm["clock_glitches_corrected"] = GLITCHES[0]
         GLITCHES[0] = 0
         sm["misc_pystone_us"] = misc_pystone()[0]   # the machine's speed during this repeat

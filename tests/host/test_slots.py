@@ -83,7 +83,8 @@ def test_each_slow_device_only_in_its_slots_and_one_slot_per_tick():
     enc = [_Sel(d) for d in b.enc]
     imu = _Sel(b.imu)
     stp = [_Sel(d) for d in b.stp]
-    seen = {k: set() for k in ("imu", "knee_enc_l", "knee_enc_r", "clutch_l", "clutch_r")}
+    seen = {k: set() for k in ("imu", "knee_enc_l", "knee_enc_r", "clutch_l", "clutch_r",
+                               "hip_diag")}
     ticks = 0
     moving_ticks = 0
     while not s.pilot.done and ticks < 20000:
@@ -98,6 +99,9 @@ def test_each_slow_device_only_in_its_slots_and_one_slot_per_tick():
         groups = []
         if d[4]:
             groups.append("imu")
+        if d[0] > 1 or d[1] > 1:
+            # a hip encoder's interleaved DIAG read: two frames more in this tick (10.13)
+            groups.append("hip_diag")
         if d[2]:
             groups.append("knee_enc_l")
         if d[3]:
