@@ -97,6 +97,7 @@ _LIVE = const(0x017F)           # the live bits above
 _DS_FLAGS = const(0x007C)       # F_OT | F_OTPW | F_S2GA | F_S2GB | F_OPEN_LOAD
 # F_RESET|F_DRIVER_ERROR|F_OT|F_S2GA|F_S2GB|F_NO_RESPONSE: the tang is no longer under control
 _LOSS_OF_CONTROL = const(0x0137)
+_DS_SHIFTED = const(0x1E)       # DS_OT | DS_OTPW | DS_S2GA | DS_S2GB: the F_* bits >> 1
 
 _NO_RESPONSE_AFTER = const(2)   # consecutive implausible replies before F_NO_RESPONSE
 _SETTLE = const(2)              # replies ignored after a go-to before trusting position_reached
@@ -243,29 +244,32 @@ class TMC5130:
         st = r[0]
         # MISO stuck / chip unpowered (FS §11 "no response"): an all-ones reply (0xFF status
         # would mean both stop switches, which are not wired) or an all-zero DRV_STATUS reply
-        # (impossible: either stst = 1 or CS_ACTUAL >= IHOLD > 0).
-        allones = st == 0xFF and r[1] == 0xFF and r[2] == 0xFF and r[3] == 0xFF and r[4] == 0xFF
-        allzero = st == 0 and r[1] == 0 and r[2] == 0 and r[3] == 0 and r[4] == 0
-        if allones or (allzero and answered == DRV_STATUS):
-            self.bad_replies = (self.bad_replies + 1) & 0x3FFFFFFF
-            if self._bad_run < 1000:
-                self._bad_run += 1
-            if self._bad_run >= _NO_RESPONSE_AFTER:
-                self._raise(F_NO_RESPONSE)
-            return 0
+        # (impossible: either stst = 1 or CS_ACTUAL >= IHOLD > 0).  (Tested only when the
+        # status byte is one of the two: the other bytes need not be looked at otherwise.)
+        allzero = False
+        if st == 0xFF or st == 0:
+            allones = st == 0xFF and r[1] == 0xFF and r[2] == 0xFF and r[3] == 0xFF and r[4] == 0xFF
+            allzero = st == 0 and r[1] == 0 and r[2] == 0 and r[3] == 0 and r[4] == 0
+            if allones or (allzero and answered == DRV_STATUS):
+                self.bad_replies = (self.bad_replies + 1) & 0x3FFFFFFF
+                if self._bad_run < 1000:
+                    self._bad_run += 1
+                if self._bad_run >= _NO_RESPONSE_AFTER:
+                    self._raise(F_NO_RESPONSE)
+                return 0
+        # .flags computed in a local and stored once (flags_seen once: every bit .flags ever
+        # had is in flags_seen already, each setter ORs both)
+        f = self.flags
         if not allzero:
             self._bad_run = 0
-            self.flags &= ~F_NO_RESPONSE
+            f &= ~F_NO_RESPONSE
         self.status = st
-        f = self.flags & ~(F_RESET | F_DRIVER_ERROR)
-        if st & ST_RESET_FLAG:
-            f |= F_RESET
-        if st & ST_DRIVER_ERROR:
-            f |= F_DRIVER_ERROR
-        self.flags = f
-        self.flags_seen |= f
+        # SPI_STATUS reset_flag / driver_error are F_RESET / F_DRIVER_ERROR bit for bit
+        f = (f & ~(F_RESET | F_DRIVER_ERROR)) | (st & (ST_RESET_FLAG | ST_DRIVER_ERROR))
         quiet = 0 if allzero else 1
         if answered == RAMP_STAT:
+            self.flags = f
+            self.flags_seen |= f
             rs = (r[3] << 8) | r[4]
             self.ramp_stat = rs
             if rs & RS_EVENT_STOP_SG:
@@ -276,15 +280,8 @@ class TMC5130:
             self.drv_hi = hi
             self.cs_actual = r[2] & 0x1F
             self.sg_result = ((r[3] & 0x03) << 8) | r[4]
-            f = self.flags & ~_DS_FLAGS
-            if hi & DS_OT:
-                f |= F_OT
-            if hi & DS_OTPW:
-                f |= F_OTPW
-            if hi & DS_S2GA:
-                f |= F_S2GA
-            if hi & DS_S2GB:
-                f |= F_S2GB
+            # ot, otpw, s2ga, s2gb are F_OT .. F_S2GB one bit up (checked at import)
+            f = (f & ~_DS_FLAGS) | ((hi & _DS_SHIFTED) << 1)
             if hi & (DS_OLA | DS_OLB):
                 f |= F_OPEN_LOAD
             self.flags = f
@@ -294,6 +291,9 @@ class TMC5130:
                 quiet = 0
                 if self.lock_state == LOCKING or self.lock_state == UNLOCKING:
                     self._stall()
+        else:
+            self.flags = f
+            self.flags_seen |= f
         return quiet
 
     def _raise(self, bit):
@@ -323,34 +323,21 @@ class TMC5130:
         one's data, FS §2), then step the lock state machine.  Returns .lock_state.  While
         re-referencing after homing it writes instead (2 datagrams, then 1)."""
         hp = self._home_phase
-        if hp == 2:
-            # at the end stop (the ramp is held by the sg stop event): define XACTUAL there and
-            # aim at the real target
-            self._xfer(_WRITE | XACTUAL, self.stop_pos)
-            self._xfer(_WRITE | XTARGET, self._final)
-            self._home_phase = 3
-            return self.lock_state
-        if hp == 3:
-            self._xfer(_WRITE | RAMP_STAT, RS_EVENT_STOP_SG)   # release the stop: move on
-            self.ramp_stat &= ~RS_EVENT_STOP_SG
-            self._home_phase = 0
-            self.homed = True
-            self.homings += 1
-            self.move_ms = 0
-            self._settle = _SETTLE
-            return self.lock_state
+        if hp >= 2:
+            return self._poll_homing(hp)
         # the read datagram (as _xfer(nxt, 0), written out), then its reply decoded unless it
         # is the quiet reply already decoded for that register (see __init__)
         nxt = self._next_read
         r = self._r
-        self._cs(0)
+        cs = self._cs
+        cs(0)
         if nxt == RAMP_STAT:
             self._next_read = DRV_STATUS
             self._xfer_spi(self._w_rs, r)
         else:
             self._next_read = RAMP_STAT
             self._xfer_spi(self._w_ds, r)
-        self._cs(1)
+        cs(1)
         self.transfers = (self.transfers + 1) & 0x3FFFFFFF
         answered = self._pending
         self._pending = nxt
@@ -381,8 +368,9 @@ class TMC5130:
             # Driver off, shorted or silent: the tang position can no longer be vouched for.
             self._fault()
             return self.lock_state
-        if ls == LOCKING or ls == UNLOCKING:
-            self.move_ms += 1
+        if ls & 1:                     # LOCKING or UNLOCKING (the odd states, checked below)
+            m = self.move_ms + 1
+            self.move_ms = m
             if self._settle > 0:
                 self._settle -= 1
             elif (self.status & ST_POSITION_REACHED) and self._bad_run == 0:
@@ -391,16 +379,37 @@ class TMC5130:
                     self._raise(F_HOME_FAILED)
                     self._fault()
                     return self.lock_state
-                self.lock_state = LOCKED if ls == LOCKING else UNLOCKED
-                self.last_move_ms = self.move_ms
-                return self.lock_state
+                ls = LOCKED if ls == LOCKING else UNLOCKED
+                self.lock_state = ls
+                self.last_move_ms = m
+                return ls
             limit = self.timeout_ms
             if self._home_phase == 1:
-                limit = self.timeout_ms + self.timeout_ms
-            if self.move_ms > limit:
+                limit = limit + limit
+            if m > limit:
                 self.timeouts += 1
                 self._raise(F_LOCK_TIMEOUT)
                 self._fault()
+                return self.lock_state
+        return ls
+
+    def _poll_homing(self, hp):
+        """poll() while re-referencing after homing (_home_phase 2, 3): writes, no read."""
+        if hp == 2:
+            # at the end stop (the ramp is held by the sg stop event): define XACTUAL there and
+            # aim at the real target
+            self._xfer(_WRITE | XACTUAL, self.stop_pos)
+            self._xfer(_WRITE | XTARGET, self._final)
+            self._home_phase = 3
+            return self.lock_state
+        if hp == 3:
+            self._xfer(_WRITE | RAMP_STAT, RS_EVENT_STOP_SG)   # release the stop: move on
+            self.ramp_stat &= ~RS_EVENT_STOP_SG
+            self._home_phase = 0
+            self.homed = True
+            self.homings += 1
+            self.move_ms = 0
+            self._settle = _SETTLE
         return self.lock_state
 
     def lock(self):
@@ -517,3 +526,12 @@ class TMC5130:
             self.lock_state = LOCK_FAULT
             self._go(self.unlock_pos, UNLOCKING)
         return True
+
+
+# _decode() and poll() rely on these bit layouts (const copies folded into the bytecode)
+if ((ST_RESET_FLAG, ST_DRIVER_ERROR) != (F_RESET, F_DRIVER_ERROR)
+        or (DS_OT << 1, DS_OTPW << 1, DS_S2GA << 1, DS_S2GB << 1) != (F_OT, F_OTPW, F_S2GA, F_S2GB)
+        or _DS_SHIFTED != DS_OT | DS_OTPW | DS_S2GA | DS_S2GB
+        or _DS_FLAGS != F_OT | F_OTPW | F_S2GA | F_S2GB | F_OPEN_LOAD
+        or [v & 1 for v in (UNLOCKED, LOCKING, LOCKED, UNLOCKING, LOCK_FAULT)] != [0, 1, 0, 1, 0]):
+    raise ImportError("stepper: a bit layout that _decode / poll rely on changed")
