@@ -276,8 +276,23 @@ class AS5048A:
         leaves the pipeline primed with an angle read.  EF in the DIAG answer is left for the
         angle path to handle (EF stays set until the error register is read).
         """
-        w = self._xfer(CMD_READ_DIAG)
-        d = self._xfer(CMD_READ_ANGLE)
+        # (the two _xfer() calls written out: the DIAG read is the tick's slot-9 work, 10.13)
+        tx = self._tx
+        rx = self._rx
+        cs = self._cs
+        wr = self._wr
+        tx[0] = CMD_READ_DIAG >> 8
+        tx[1] = CMD_READ_DIAG & 0xFF
+        cs(0)
+        wr(tx, rx)
+        cs(1)
+        w = (rx[0] << 8) | rx[1]
+        tx[0] = CMD_READ_ANGLE >> 8
+        tx[1] = CMD_READ_ANGLE & 0xFF
+        cs(0)
+        wr(tx, rx)
+        cs(1)
+        d = (rx[0] << 8) | rx[1]
         self._s[S_PRIMED] = 1
         if not parity_ok(d):
             self.parity_errors += 1
