@@ -1456,6 +1456,99 @@ def can_tick(st: ptr32, d: ptr8, rx, io) -> int:
         return -4 - rest
     return -3
 # ---- end i13 can_tick ---------------------------------------------------------------------
+# ---- i13: dmp_pitch, the IMU packet's decode and pitch in one call (10.13) ---------------
+@micropython.viper
+def dmp_pitch(r: ptr8, mount: int, q: ptr32, nd: ptr32) -> int:
+    # firmware/drivers/mpu9250.py dmp_pitch_plain step for step: dmp_quat above, then
+    # atan2_mdeg(nd[0], nd[1]) above, written out one after the other.  Returns the pitch in
+    # mdeg, or -0x3FFFFFFF (mpu9250.PITCH_BAD: a small int on every port) when the packet
+    # fails the checks (q, nd untouched).
+    w = ((r[1] << 8) | r[2]) - ((r[1] & 0x80) << 9) + (r[3] >> 7)
+    x = ((r[5] << 8) | r[6]) - ((r[5] & 0x80) << 9) + (r[7] >> 7)
+    y = ((r[9] << 8) | r[10]) - ((r[9] & 0x80) << 9) + (r[11] >> 7)
+    z = ((r[13] << 8) | r[14]) - ((r[13] & 0x80) << 9) + (r[15] >> 7)
+    if w > 16900 or w < -16900 or x > 16900 or x < -16900:
+        return -0x3FFFFFFF
+    if y > 16900 or y < -16900 or z > 16900 or z < -16900:
+        return -0x3FFFFFFF
+    s = w * w + x * x
+    if s > 285212672:
+        return -0x3FFFFFFF
+    s += y * y
+    if s > 285212672:
+        return -0x3FFFFFFF
+    s += z * z
+    if s < 251658240 or s > 285212672:
+        return -0x3FFFFFFF
+    if mount == 1:
+        bw = (w + x - y - z + 1) >> 1
+        bx = (x + y - w - z + 1) >> 1
+        by = (w - x + y - z + 1) >> 1
+        bz = (w + x + y + z + 1) >> 1
+        w = bw
+        x = bx
+        y = by
+        z = bz
+    q[0] = w
+    q[1] = x
+    q[2] = y
+    q[3] = z
+    xx = x * x
+    yy = y * y
+    ay = (w * y - x * z) << 1
+    ax = w * w + xx + yy + z * z - ((xx + yy) << 1)
+    nd[0] = ay
+    nd[1] = ax
+    # atan2_mdeg(ay, ax)
+    if ax == 0 and ay == 0:
+        return 0
+    a = 0
+    if ax < 0:
+        if ay >= 0:
+            t = ay
+            ay = 0 - ax
+            ax = t
+            a = 23040000
+        else:
+            t = 0 - ay
+            ay = ax
+            ax = t
+            a = -23040000
+    m = ax
+    if ay > m:
+        m = ay
+    elif 0 - ay > m:
+        m = 0 - ay
+    while m >= 0x8000000:
+        m >>= 1
+        ax >>= 1
+        ay >>= 1
+    while m < 0x4000000:
+        m <<= 1
+        ax <<= 1
+        ay <<= 1
+    tab = ptr32(_ATAN_TAB)
+    i = 0
+    while i < 18:
+        if ay > 0:
+            t = ax + (ay >> i)
+            ay = ay - (ax >> i)
+            a += tab[i]
+        else:
+            t = ax - (ay >> i)
+            ay = ay + (ax >> i)
+            a -= tab[i]
+        ax = t
+        i += 1
+    if a >= 0:
+        a = (a >> 8) + ((a >> 7) & 1)
+    else:
+        a = 0 - a
+        a = 0 - ((a >> 8) + ((a >> 7) & 1))
+    if a <= -180000:
+        return 180000
+    return a
+# ---- end i13 dmp_pitch --------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -1475,6 +1568,7 @@ sd_put = None       # i13log (10.11)
 drive_fold = None
 read_fold = None    # 10.13
 can_tick = None
+dmp_pitch = None
 
 if HAVE_VIPER:
     try:
@@ -1506,4 +1600,5 @@ if HAVE_VIPER:
     drive_fold = _ns["drive_fold"]
     read_fold = _ns["read_fold"]
     can_tick = _ns["can_tick"]
+    dmp_pitch = _ns["dmp_pitch"]
     _ns = None

@@ -146,6 +146,21 @@ def dmp_quat_plain(r, mount, q, nd):
 # decode + check + remap of a packet: one viper call where the runtime has it (kernels.py)
 dmp_quat = _K.dmp_quat or dmp_quat_plain
 
+PITCH_BAD = const(-0x3FFFFFFF)   # dmp_pitch: the packet failed the checks (a small int on
+                                  # every port: no allocation in the tick)
+
+
+def dmp_pitch_plain(r, mount, q, nd):
+    """dmp_quat_plain, then the pitch atan2_mdeg(nd[0], nd[1]) in mdeg; PITCH_BAD (q, nd
+    untouched) when the packet fails the checks.  Plain twin of kernels.dmp_pitch (the two
+    kernels of one packet in one call, docs/performance.md 10.13)."""
+    if not dmp_quat_plain(r, mount, q, nd):
+        return PITCH_BAD
+    return _atan2_plain(nd[0], nd[1])
+
+
+dmp_pitch = _K.dmp_pitch or dmp_pitch_plain
+
 
 def _default_delay_ms(ms):
     import time
@@ -401,13 +416,14 @@ class MPU9250:
         self._cs(0)
         self._wr(self._tp, r)
         self._cs(1)
-        nd = self._nd
-        if not dmp_quat(r, self.mount, self.quat, nd):   # magnitude check, remap (FS §6, §8)
+        # magnitude check, remap (FS §6, §8) and the pitch: one kernel call
+        p = dmp_pitch(r, self.mount, self.quat, self._nd)
+        if p == PITCH_BAD:
             self.corrupt += 1
             self.flags |= F_CORRUPT
             self._fifo_reset_start()
             return self._no_packet()
-        self.pitch_mdeg = atan2_mdeg(nd[0], nd[1])
+        self.pitch_mdeg = p
         self.packets += 1
         self.age_ms = 0
         self.flags &= ~(_EVENTS | F_STALE)

@@ -1414,7 +1414,7 @@ def kernels_equal():
     qb = array("i", [0] * 4)
     na = array("i", [0, 0])
     nb = array("i", [0, 0])
-    bad = n = 0
+    bad = n = bad_p = 0
     for i in range(3000):
         for j in range(1, 17):
             seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
@@ -1430,7 +1430,15 @@ def kernels_equal():
             if (a != K.dmp_quat(r, mount, qb, nb) or list(qa) != list(qb)
                     or list(na) != list(nb)):
                 bad += 1
+            if K.dmp_pitch is not None:
+                # 10.13: decode and pitch in one call, against the twin
+                pa = IMU.dmp_pitch_plain(r, mount, qa, na)
+                if (pa != K.dmp_pitch(r, mount, qb, nb) or list(qa) != list(qb)
+                        or list(na) != list(nb)):
+                    bad_p += 1
     out["dmp_quat"] = [n, bad]
+    if K.dmp_pitch is not None:
+        out["dmp_pitch"] = [n, bad_p]
     # sd_put (the log record gathered and stored in the SD ring, block opened and closed there)
     # against sdlog.sd_put_plain: two logs fed the same records, drained the same way (a ring
     # left full now and then, so the 0 return is taken too), each falling back to append()

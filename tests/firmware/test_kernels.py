@@ -852,3 +852,33 @@ def test_can_tick_viper_equals_plain():
         n, bad, seen = glue_cases.compare_can_tick(1500, seed, kern)
         assert bad == 0, (seed, bad)
         assert seen == 31, seen                 # every kind of result
+
+
+def test_dmp_pitch_twin_and_viper_equals_plain():
+    # the IMU packet's decode and pitch in one call (docs/performance.md 10.13): the twin is
+    # dmp_quat_plain then fixed.atan2_mdeg, the kernel equals the twin on the packets of
+    # test_dmp_quat_viper_equals_plain (accepted and refused, both mounts)
+    from firmware.fixed import atan2_mdeg
+
+    assert (K.dmp_pitch is not None) == HAVE_VIPER
+    assert (IMU.dmp_pitch is K.dmp_pitch) == HAVE_VIPER
+    bad = 0
+    n = 0
+    for r in _dmp_packets(6000):
+        for mount in (IMU.MOUNT_ALIGNED, IMU.MOUNT_BACK_VERTICAL):
+            qa = array("i", [-7, -7, -7, -7])
+            na = array("i", [-7, -7])
+            ok = IMU.dmp_quat_plain(r, mount, qa, na)
+            want = atan2_mdeg(na[0], na[1]) if ok else IMU.PITCH_BAD
+            qb = array("i", [-7, -7, -7, -7])
+            nb = array("i", [-7, -7])
+            assert IMU.dmp_pitch_plain(r, mount, qb, nb) == want
+            assert list(qa) == list(qb) and list(na) == list(nb)
+            if K.dmp_pitch is not None:
+                qc = array("i", [-7, -7, -7, -7])
+                nc = array("i", [-7, -7])
+                assert K.dmp_pitch(r, mount, qc, nc) == want, (bytes(r), mount)
+                assert list(qa) == list(qc) and list(na) == list(nc), (bytes(r), mount)
+            n += 1
+            bad += not ok
+    assert 0.1 * n < bad < 0.8 * n
