@@ -391,9 +391,11 @@ class MPU9250:
             return self._no_packet()
         # FIFO count (as _fifo_count(), written out: one method call less per poll)
         r = self._r3
-        self._cs(0)
-        self._wr(self._tc, r)
-        self._cs(1)
+        cs = self._cs
+        wr = self._wr
+        cs(0)
+        wr(self._tc, r)
+        cs(1)
         n = ((r[1] & 0x1F) << 8) | r[2]
         self.fifo_count = n
         plen = PACKET_LEN
@@ -413,9 +415,9 @@ class MPU9250:
         # the burst's command bytes (address, then zeros) are set once in __init__ and never
         # written: no per-packet loop clearing them
         r = self._rp
-        self._cs(0)
-        self._wr(self._tp, r)
-        self._cs(1)
+        cs(0)
+        wr(self._tp, r)
+        cs(1)
         # magnitude check, remap (FS §6, §8) and the pitch: one kernel call
         p = dmp_pitch(r, self.mount, self.quat, self._nd)
         if p == PITCH_BAD:
