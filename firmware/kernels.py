@@ -1097,6 +1097,458 @@ def drive_fold(meas: ptr32, st: ptr32, hs: ptr32, dflags: int) -> int:
         leg += 1
     return f
 # ---- end i13glue -----------------------------------------------------------------------
+# ---- i13: read_fold, the encoders and the summary bits of DriverHw.read (10.13) ---------
+@micropython.viper
+def read_fold(meas: ptr32, tab, mask: int, hs: ptr32) -> int:
+    # firmware/hw.py read_fold_plain step for step.  tab = (s0, bus0, s1, bus1, s2, bus2, s3,
+    # bus3, drive_st): per encoder (hip L, hip R, knee L, knee R) its AS5048A state array and
+    # its bus tuple (cs.value, spi.write_readinto, READ_ANGLE frame, rx), then CanMaster._st.
+    # mask bits 0..3: the encoders still to read (each as enc_read above, step for step);
+    # bits 4..7: the encoders read this tick, folded.  A read that needs the driver's full path
+    # returns -1 - i (R_FULL, no frame sent) or -5 - i (R_BAD_WORD, the word in rx): Python
+    # finishes that read and calls again without the bits <= i.  Then the fold: angles into
+    # meas[0..3] (M_HIP_L.. M_KNEE_R), the encoder summary bits (hips SF_HIP_ENC_*, knees held
+    # in hs[2] = HS_KENC_SF, their events in hs[3] = HS_KENC_EV, SF_ENC_EVENT), and drive_fold
+    # (above) written out, with the master's flags in hs[4] (HS_DFLAGS).  Returns the bits.
+    i = 0
+    while i < 4:
+        if mask & (1 << i):
+            s = ptr32(tab[i + i])
+            bus = tab[i + i + 1]
+            rx = ptr8(bus[3])
+            f = s[0] & ~0x27                      # ~_PER_CALL
+            s[0] = f
+            left = s[4] - 1
+            if s[6] != 0 or s[5] == 0 or left < 0:
+                return -1 - i                     # R_FULL
+            s[4] = left
+            cs = bus[0]
+            cs(0)
+            bus[1](bus[2], bus[3])
+            cs(1)
+            w = (rx[0] << 8) | rx[1]
+            p = w ^ (w >> 8)
+            p ^= p >> 4
+            p ^= p >> 2
+            p ^= p >> 1
+            c = w & 0x3FFF
+            if (p & 1) != 0 or (w & 0x4000) != 0 or c == 0:
+                return -5 - i                     # R_BAD_WORD
+            if f & 0x1300:                        # _DIAG_INVALID: AS5048A._fail written out
+                a = s[3]
+                if a < 0x3FFFFFF:
+                    a += 1
+                    s[3] = a
+                if a > 5:                         # STALE_AFTER
+                    f |= 0x0008                   # F_STALE
+                s[0] = f
+            else:
+                if c == s[1]:
+                    n = s[7]
+                    if n < 500:                   # FROZEN_AFTER
+                        n += 1
+                        s[7] = n
+                        if n == 500:
+                            s[10] = s[10] + 1
+                            f |= 0x0010           # F_FROZEN
+                else:
+                    s[7] = 0
+                    f &= ~0x0010
+                    s[1] = c
+                    d = c - s[8]
+                    if d >= 8192:
+                        d -= 16384
+                    elif d < -8192:
+                        d += 16384
+                    p = d * 5625
+                    if p >= 0:
+                        a = (p >> 8) + ((p >> 7) & 1)
+                    else:
+                        p = 0 - p
+                        a = 0 - ((p >> 8) + ((p >> 7) & 1))
+                    if ((s[9] >> 31) & 1) != 0 and a != -180000:
+                        a = 0 - a
+                    s[2] = a
+                s[3] = 0
+                s[0] = f & ~0x0008
+        i += 1
+    # the fold (every word tested is a flag word >= 0; the angle is a bit copy)
+    f = 0
+    ev = 0
+    i = 0
+    while i < 4:
+        if mask & (16 << i):
+            s = ptr32(tab[i + i])
+            meas[i] = s[2]                        # S_MDEG -> M_HIP_L + i
+            ef = s[0]
+            if i < 2:
+                if ef & 0x1308:                   # _ENC_BAD
+                    f |= 1 << i                   # SF_HIP_ENC_L / _R
+                ev |= ef & 0x0017                 # _ENC_EVENT
+            else:
+                b = 1 << i                        # SF_KNEE_ENC_L / _R
+                k = hs[2] & ~b
+                if ef & 0x1308:
+                    k |= b
+                hs[2] = k
+                b = 1 << (i - 2)
+                k = hs[3] & ~b
+                if ef & 0x0017:
+                    k |= b
+                hs[3] = k
+        i += 1
+    if ev != 0 or hs[3] != 0:
+        f |= 0x0010                               # SF_ENC_EVENT
+    f |= hs[2]
+    st = ptr32(tab[8])
+    meas[5] = st[10]
+    meas[6] = st[11]
+    meas[7] = st[8]
+    meas[8] = st[9]
+    meas[9] = st[4]
+    meas[10] = st[5]
+    f |= hs[0] | hs[1]
+    dflags = hs[4]
+    if dflags & 0x0001:                  # CAN F_BUS_OFF
+        f |= 0x0800                      # SF_BUS_OFF
+    if dflags & 0x2000A:                 # CAN.SUM_WARN
+        f |= 0x1000                      # SF_CAN_WARN
+    leg = 0
+    while leg < 2:
+        lf = st[16 + leg]                # S_LF
+        if (lf & 0x0404) != 0 or st[2 + leg] != 4 or st[12 + leg] > 5:   # SUM_LINK, S_PS, S_AGE
+            f |= 0x0080 << leg           # SF_DRIVE_LINK_L / _R
+        if (lf & 0x0210) != 0:           # CAN.SUM_FAULT
+            f |= 0x0200 << leg           # SF_DRIVE_FAULT_L / _R
+        leg += 1
+    return f
+# ---- end i13 read_fold --------------------------------------------------------------------
+# ---- i13: can_tick, the CAN master's tick in one call (10.13) ------------------------------
+@micropython.viper
+def can_tick(st: ptr32, d: ptr8, rx, io) -> int:
+    # firmware/drivers/can_drive.py can_tick_plain step for step: can_drain, can_post and
+    # rpdo_pack above written out one after the other, with the bus-state check between the
+    # last two, over the state words st (S_* there, as literals here; the post's arguments and
+    # the torques are words too: S_RUN 44, S_SYNC 45, S_HBT 46, S_T0 47, S_T1 48, S_STEP 49,
+    # S_POSTF 50, S_BL 51, S_ENREQ 42), io = (any, recv, full view of d, bus state).
+    # Returns a drive's other frame as can_drain does (> 0: Python dispatches it and calls
+    # again), else -1 (the master does not command in this phase), -2 (bus off: nothing
+    # packed), -3 (both RPDO1 payloads packed: send them) or -4 - rest (rest: the drives that
+    # need CiA 402 sequencing; st[S_STEP] = 1: the next call packs only, and returns -3).
+    # Every word read is >= 0 but the torques, sign-extended as (v ^ h) - h.
+    if st[49] == 0:
+        anyf = io[0]
+        recv = io[1]
+        mv = io[2]
+        n = st[43]
+        while n < 16:
+            if int(anyf(0)) == 0:
+                break
+            rx[3] = mv
+            recv(0, rx)
+            n += 1
+            cob = int(rx[0])
+            dlc = int(len(rx[3]))
+            node = cob & 0x7F
+            if node == st[30]:
+                leg = 0
+            elif node == st[31]:
+                leg = 1
+            else:
+                continue
+            fn = cob & 0x780
+            if fn == 0x180 and dlc >= 4:
+                sw = d[0] | (d[1] << 8)
+                st[0 + leg] = sw
+                # power_state(sw), FS §6
+                m = sw & 0x4F
+                if m == 0x00:
+                    ps = 0
+                elif m == 0x40:
+                    ps = 1
+                elif m == 0x0F:
+                    ps = 6
+                elif m == 0x08:
+                    ps = 7
+                else:
+                    m = sw & 0x6F
+                    if m == 0x21:
+                        ps = 2
+                    elif m == 0x23:
+                        ps = 3
+                    elif m == 0x27:
+                        ps = 4
+                    elif m == 0x07:
+                        ps = 5
+                    else:
+                        ps = 8
+                st[2 + leg] = ps
+                p = d[2] | (d[3] << 8)
+                if p & 0x8000:
+                    p -= 0x10000
+                lim = st[34]
+                if p > 0 - lim and p < lim:
+                    p *= st[32]
+                    den = st[33]
+                    if p >= 0:
+                        p = (p + (den >> 1)) // den
+                    else:
+                        p = 0 - ((0 - p + (den >> 1)) // den)
+                else:
+                    p = 0
+                st[4 + leg] = p
+                if dlc >= 5:
+                    m = d[4]
+                    if m & 0x80:
+                        m -= 256
+                    st[6 + leg] = m
+                st[22 + leg] = st[22 + leg] | 1
+                st[12 + leg] = 0
+            elif fn == 0x280 and dlc >= 8:
+                num = st[35]
+                den = st[36]
+                lim = st[37]
+                half = den >> 1
+                o = 0
+                while o < 8:
+                    b3 = d[o + 3]
+                    if b3 >= 0x40 and b3 < 0xC0:
+                        st[16 + leg] = st[16 + leg] | 0x0800          # F_RANGE
+                    else:
+                        hi = b3
+                        if b3 & 0x80:
+                            hi = b3 - 256
+                        v = d[o] | (d[o + 1] << 8) | (d[o + 2] << 16) | (hi << 24)
+                        if v > lim or v < 0 - lim:
+                            st[16 + leg] = st[16 + leg] | 0x0800
+                        else:
+                            v *= num
+                            if v >= 0:
+                                v = (v + half) // den
+                            else:
+                                v = 0 - ((half - v) // den)
+                            if o == 0:
+                                st[8 + leg] = v
+                            else:
+                                st[10 + leg] = v
+                    o += 4
+                st[22 + leg] = st[22 + leg] | 2
+            else:
+                st[43] = n
+                return (leg + 1) | fn | (dlc << 12)
+        st[43] = n
+        # the receive's backlog test (16 frames in and more waiting), then can_post
+        bl = 0
+        if n == 16:
+            if int(anyf(0)) != 0:
+                bl = 1
+        st[51] = bl
+        run = st[44]
+        sync_running = 0
+        hb_timeout = 0
+        if run != 0:
+            sync_running = st[45]
+            hb_timeout = st[46]
+        en = 0
+        if st[42] == 1:
+            en = 1
+        acc = 0
+        leg = 0
+        while leg < 2:
+            lf = st[16 + leg]
+            if sync_running:
+                got = st[22 + leg]
+                if got != 3:
+                    lost = st[18 + leg]
+                    if lost < 0x3FFFFFFF - 2:
+                        if (got & 1) == 0:
+                            lost += 1
+                        if (got & 2) == 0:
+                            lost += 1
+                        st[18 + leg] = lost
+                    lf |= 0x0008                      # F_TPDO_MISSING
+                else:
+                    lf &= ~0x0008
+            st[22 + leg] = 0
+            a = st[12 + leg]
+            if a < 0x3FFFFFFF:
+                a += 1
+                st[12 + leg] = a
+            if hb_timeout > 0:
+                h = st[14 + leg]
+                if h < 0x3FFFFFFF:
+                    h += 1
+                    st[14 + leg] = h
+                if h > hb_timeout and (lf & 0x0004) == 0:
+                    lf |= 0x0004                      # F_HEARTBEAT_LOST
+                    st[20 + leg] = st[20 + leg] + 1
+            ps = st[2 + leg]
+            if ps == 7 or ps == 6:
+                lf |= 0x0200                          # F_DRIVE_FAULT
+            else:
+                lf &= ~0x0200
+            st[16 + leg] = lf
+            if ps != 4 or (lf & 0x0604) != 0 or a > 5:
+                en = 0
+            acc |= lf
+            leg += 1
+        if en:
+            acc |= 0x1000000                          # EN_BIT
+        st[50] = acc
+        if run == 0:
+            return -1
+        bsf = io[3]
+        if int(bsf()) == 4:                           # pyb.CAN.BUS_OFF
+            return -2
+    # rpdo_pack, the torques from st[47], st[48]
+    h = 1
+    h <<= 31
+    t0 = (st[47] ^ h) - h
+    t1 = (st[48] ^ h) - h
+    buf = ptr8(io[4])
+    rest = 0
+    leg = 0
+    while leg < 2:
+        cw = st[28 + leg]
+        ps = st[2 + leg]
+        if cw == 0x10000:                         # CW_NONE
+            if st[42] != 0 and ps == 4 and st[24 + leg] == 0:
+                cw = 0x0F
+            else:
+                rest |= 1 << leg
+                leg += 1
+                continue
+        else:
+            st[28 + leg] = 0x10000
+        st[26 + leg] = cw
+        p = 0
+        if cw == 0x0F and ps == 4:
+            t = t1
+            if leg == 0:
+                t = t0
+            lim = st[40]
+            if t > lim:
+                t = lim
+            elif t < 0 - lim:
+                t = 0 - lim
+            p = t * st[38]
+            den = st[39]
+            if p >= 0:
+                p = (p + (den >> 1)) // den
+            else:
+                p = 0 - ((0 - p + (den >> 1)) // den)
+            mp = st[41]
+            if p > mp:
+                p = mp
+            elif p < 0 - mp:
+                p = 0 - mp
+        o = leg * 4
+        buf[o] = cw & 0xFF
+        buf[o + 1] = (cw >> 8) & 0xFF
+        buf[o + 2] = p & 0xFF
+        buf[o + 3] = (p >> 8) & 0xFF
+        leg += 1
+    if st[49] != 0:
+        st[49] = 0
+        return -3
+    if rest != 0:
+        st[49] = 1
+        return -4 - rest
+    return -3
+# ---- end i13 can_tick ---------------------------------------------------------------------
+# ---- i13: dmp_pitch, the IMU packet's decode and pitch in one call (10.13) ---------------
+@micropython.viper
+def dmp_pitch(r: ptr8, mount: int, q: ptr32, nd: ptr32) -> int:
+    # firmware/drivers/mpu9250.py dmp_pitch_plain step for step: dmp_quat above, then
+    # atan2_mdeg(nd[0], nd[1]) above, written out one after the other.  Returns the pitch in
+    # mdeg, or -0x3FFFFFFF (mpu9250.PITCH_BAD: a small int on every port) when the packet
+    # fails the checks (q, nd untouched).
+    w = ((r[1] << 8) | r[2]) - ((r[1] & 0x80) << 9) + (r[3] >> 7)
+    x = ((r[5] << 8) | r[6]) - ((r[5] & 0x80) << 9) + (r[7] >> 7)
+    y = ((r[9] << 8) | r[10]) - ((r[9] & 0x80) << 9) + (r[11] >> 7)
+    z = ((r[13] << 8) | r[14]) - ((r[13] & 0x80) << 9) + (r[15] >> 7)
+    if w > 16900 or w < -16900 or x > 16900 or x < -16900:
+        return -0x3FFFFFFF
+    if y > 16900 or y < -16900 or z > 16900 or z < -16900:
+        return -0x3FFFFFFF
+    s = w * w + x * x
+    if s > 285212672:
+        return -0x3FFFFFFF
+    s += y * y
+    if s > 285212672:
+        return -0x3FFFFFFF
+    s += z * z
+    if s < 251658240 or s > 285212672:
+        return -0x3FFFFFFF
+    if mount == 1:
+        bw = (w + x - y - z + 1) >> 1
+        bx = (x + y - w - z + 1) >> 1
+        by = (w - x + y - z + 1) >> 1
+        bz = (w + x + y + z + 1) >> 1
+        w = bw
+        x = bx
+        y = by
+        z = bz
+    q[0] = w
+    q[1] = x
+    q[2] = y
+    q[3] = z
+    xx = x * x
+    yy = y * y
+    ay = (w * y - x * z) << 1
+    ax = w * w + xx + yy + z * z - ((xx + yy) << 1)
+    nd[0] = ay
+    nd[1] = ax
+    # atan2_mdeg(ay, ax)
+    if ax == 0 and ay == 0:
+        return 0
+    a = 0
+    if ax < 0:
+        if ay >= 0:
+            t = ay
+            ay = 0 - ax
+            ax = t
+            a = 23040000
+        else:
+            t = 0 - ay
+            ay = ax
+            ax = t
+            a = -23040000
+    m = ax
+    if ay > m:
+        m = ay
+    elif 0 - ay > m:
+        m = 0 - ay
+    while m >= 0x8000000:
+        m >>= 1
+        ax >>= 1
+        ay >>= 1
+    while m < 0x4000000:
+        m <<= 1
+        ax <<= 1
+        ay <<= 1
+    tab = ptr32(_ATAN_TAB)
+    i = 0
+    while i < 18:
+        if ay > 0:
+            t = ax + (ay >> i)
+            ay = ay - (ax >> i)
+            a += tab[i]
+        else:
+            t = ax - (ay >> i)
+            ay = ay + (ax >> i)
+            a -= tab[i]
+        ax = t
+        i += 1
+    if a >= 0:
+        a = (a >> 8) + ((a >> 7) & 1)
+    else:
+        a = 0 - a
+        a = 0 - ((a >> 8) + ((a >> 7) & 1))
+    if a <= -180000:
+        return 180000
+    return a
+# ---- end i13 dmp_pitch --------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -1114,6 +1566,9 @@ sup_post = None
 enc_read = None
 sd_put = None       # i13log (10.11)
 drive_fold = None
+read_fold = None    # 10.13
+can_tick = None
+dmp_pitch = None
 
 if HAVE_VIPER:
     try:
@@ -1143,4 +1598,7 @@ if HAVE_VIPER:
     enc_read = _ns["enc_read"]
     sd_put = _ns["sd_put"]          # i13log (10.11)
     drive_fold = _ns["drive_fold"]
+    read_fold = _ns["read_fold"]
+    can_tick = _ns["can_tick"]
+    dmp_pitch = _ns["dmp_pitch"]
     _ns = None

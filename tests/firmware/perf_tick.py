@@ -709,6 +709,9 @@ def time_drivers(costs, repeats):
             stub = stub_l
         sm = _fw_summaries(raw, stub)
         sm["worst_ticks"] = _worst(raw, stub, 16)
+        if SESSION is not DEFAULT_SESSION:
+            # the short session: its dearest 2 % (the p99's neighbourhood), to locate them
+            sm["top_ticks"] = _worst(raw, stub, n // 50)
         sm["clock_glitches_corrected"] = GLITCHES[0]
         GLITCHES[0] = 0
         sm["misc_pystone_us"] = misc_pystone()[0]   # the machine's speed during this repeat
@@ -993,6 +996,13 @@ def profile(costs):
     # `sensors` stage's self time was the proxies', docs/performance.md 10.10.)
     for e in hw.enc:
         e.read = _wrap(acc, ix["sensors.encoders"], e.read)[0]
+        if hasattr(e, "resume"):
+            e.resume = _wrap(acc, ix["sensors.encoders"], e.resume)[1]
+    if hasattr(hw, "_read_fold"):
+        # 10.13: DriverHw.read calls the encoders' common path itself, in one kernel call with
+        # the fold of every summary bit and the drive feedback (hw.read_fold); the stage is that
+        # call plus the drivers' full paths (resume)
+        hw._read_fold = _wrap(acc, ix["sensors.encoders"], hw._read_fold)[3]
     for k in hw.knees:
         k.poll = _wrap(acc, ix["sensors.knees"], k.poll)[0]
     if hw.cue is not None:
@@ -1111,6 +1121,14 @@ def glue(warm=3000, m=500):
     c1 = {}.get
     for e in hw.enc:
         e.read = c0                  # an instance attribute shadows the method
+    if hasattr(hw, "_rf_tab"):
+        # 10.13: the encoders' frames are sent from read_fold: a null bus for each (the reply
+        # buffer keeps the stub's last answer, so the common path runs as in the session)
+        t = list(hw._rf_tab)
+        for i in range(4):
+            b = t[2 * i + 1]
+            t[2 * i + 1] = ([].count, {}.get, b[2], b[3])
+        hw._rf_tab = tuple(t)
     for k in hw.knees:
         k.poll = c0
     hw._imu_poll = c0
@@ -1396,7 +1414,7 @@ def kernels_equal():
     qb = array("i", [0] * 4)
     na = array("i", [0, 0])
     nb = array("i", [0, 0])
-    bad = n = 0
+    bad = n = bad_p = 0
     for i in range(3000):
         for j in range(1, 17):
             seed = (seed * 1103515245 + 12345) & 0x3FFFFFFF
@@ -1412,7 +1430,15 @@ def kernels_equal():
             if (a != K.dmp_quat(r, mount, qb, nb) or list(qa) != list(qb)
                     or list(na) != list(nb)):
                 bad += 1
+            if K.dmp_pitch is not None:
+                # 10.13: decode and pitch in one call, against the twin
+                pa = IMU.dmp_pitch_plain(r, mount, qa, na)
+                if (pa != K.dmp_pitch(r, mount, qb, nb) or list(qa) != list(qb)
+                        or list(na) != list(nb)):
+                    bad_p += 1
     out["dmp_quat"] = [n, bad]
+    if K.dmp_pitch is not None:
+        out["dmp_pitch"] = [n, bad_p]
     # sd_put (the log record gathered and stored in the SD ring, block opened and closed there)
     # against sdlog.sd_put_plain: two logs fed the same records, drained the same way (a ring
     # left full now and then, so the 0 return is taken too), each falling back to append()
@@ -1472,6 +1498,20 @@ def kernels_equal():
             import glue_cases
         n, bad, bad_ref = glue_cases.compare(3000, 1, K.drive_fold)
         out["drive_fold"] = [n, bad + bad_ref]
+    if K.read_fold is not None:
+        try:
+            from tests.firmware import glue_cases
+        except ImportError:
+            import glue_cases
+        n, bad, bad_ref, neg = glue_cases.compare_read_fold(1500, 1, K.read_fold)
+        out["read_fold"] = [n, bad + bad_ref, neg]     # neg: cases left for the full path
+    if K.can_tick is not None:
+        try:
+            from tests.firmware import glue_cases
+        except ImportError:
+            import glue_cases
+        n, bad, seen = glue_cases.compare_can_tick(1500, 1, K.can_tick)
+        out["can_tick"] = [n, bad, seen]               # seen: 31 = every kind of result
     return out
 
 

@@ -816,3 +816,69 @@ def test_drive_fold_twin_against_the_views_and_viper_equals_plain():
     for seed in (1, 2, 3):
         n, bad, bad_ref = glue_cases.compare(2000, seed, fold)
         assert bad == 0 and bad_ref == 0, (seed, bad, bad_ref)
+
+
+def test_read_fold_twin_against_the_old_read_and_viper_equals_plain():
+    # DriverHw.read's encoders and summary bits in one call (docs/performance.md 10.13): four
+    # encoders with enc_cases' states and words (every path of the common read, the full path's
+    # early returns), random read / fold masks, a CanMaster state and held words at random; the
+    # twin against 10.12's read() code over enc_cases.reference and the CanMaster's views, the
+    # kernel against the twin (without viper: the twin against itself)
+    import glue_cases
+
+    from firmware import hw as HW
+
+    assert (K.read_fold is not None) == HAVE_VIPER
+    fold = K.read_fold or HW.read_fold_plain
+    for seed in (1, 2, 3):
+        n, bad, bad_ref, neg = glue_cases.compare_read_fold(1500, seed, fold)
+        assert bad == 0 and bad_ref == 0, (seed, bad, bad_ref)
+        assert 100 < neg < n - 100, neg          # both the early returns and the folds
+
+
+def test_can_tick_viper_equals_plain():
+    # CanMaster.tick's kernel work in one call (docs/performance.md 10.13): random per-drive
+    # words, frames (the 16-frame limit and the backlog), phases, bus-off, torques at the edges,
+    # the CiA 402 second call; the kernel against can_tick_plain (without viper: the twin
+    # against itself; tests/firmware/test_can_drive.py checks tick() against receive() +
+    # command() on a scripted bus)
+    import glue_cases
+    from firmware.drivers import can_drive as CAN
+
+    assert (K.can_tick is not None) == HAVE_VIPER
+    assert CAN.can_tick is (K.can_tick or CAN.can_tick_plain)
+    kern = K.can_tick or CAN.can_tick_plain
+    for seed in (1, 2):
+        n, bad, seen = glue_cases.compare_can_tick(1500, seed, kern)
+        assert bad == 0, (seed, bad)
+        assert seen == 31, seen                 # every kind of result
+
+
+def test_dmp_pitch_twin_and_viper_equals_plain():
+    # the IMU packet's decode and pitch in one call (docs/performance.md 10.13): the twin is
+    # dmp_quat_plain then fixed.atan2_mdeg, the kernel equals the twin on the packets of
+    # test_dmp_quat_viper_equals_plain (accepted and refused, both mounts)
+    from firmware.fixed import atan2_mdeg
+
+    assert (K.dmp_pitch is not None) == HAVE_VIPER
+    assert (IMU.dmp_pitch is K.dmp_pitch) == HAVE_VIPER
+    bad = 0
+    n = 0
+    for r in _dmp_packets(6000):
+        for mount in (IMU.MOUNT_ALIGNED, IMU.MOUNT_BACK_VERTICAL):
+            qa = array("i", [-7, -7, -7, -7])
+            na = array("i", [-7, -7])
+            ok = IMU.dmp_quat_plain(r, mount, qa, na)
+            want = atan2_mdeg(na[0], na[1]) if ok else IMU.PITCH_BAD
+            qb = array("i", [-7, -7, -7, -7])
+            nb = array("i", [-7, -7])
+            assert IMU.dmp_pitch_plain(r, mount, qb, nb) == want
+            assert list(qa) == list(qb) and list(na) == list(nb)
+            if K.dmp_pitch is not None:
+                qc = array("i", [-7, -7, -7, -7])
+                nc = array("i", [-7, -7])
+                assert K.dmp_pitch(r, mount, qc, nc) == want, (bytes(r), mount)
+                assert list(qa) == list(qc) and list(na) == list(nc), (bytes(r), mount)
+            n += 1
+            bad += not ok
+    assert 0.1 * n < bad < 0.8 * n
