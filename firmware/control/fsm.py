@@ -163,8 +163,8 @@ class GaitFSM:
         points exactly, because there the pilot stands on both feet in the posture the old set
         put him in and a moved hip reference would push against the closed chain.  Tick-safe."""
         s = self.state
-        if not _STATIC[s]:
-            return 0
+        if not _STATIC[s] or self.starting or self.releasing:
+            return 0            # (a walk-on from static split stance is under way: a knee wait)
         if _CHAIR[s]:
             return 1
         k = s * 2
@@ -339,7 +339,6 @@ class GaitFSM:
             if t >= dur:
                 nxt = _END[s]
                 sw = self.swing
-                resume = 0
                 if s == DOUBLE_STANCE:
                     # The swing side flips at the end of every step, whether it rests in
                     # static split stance or walks straight on (Section 4.3).
@@ -355,9 +354,6 @@ class GaitFSM:
                                 return
                             nxt = STATIC_SPLIT_STANCE
                             self.lift_timeouts += 1
-                            # forward is still held: wait there for the back leg to unload,
-                            # as a walk-on press does (START_WAIT_MS, below)
-                            resume = 1
                 elif s == SINGLE_STANCE and self.foot_evidence and (self.foot_up >> sw) & 1:
                     # heel strike is due but the swing foot is still in the air: hold the
                     # swing's end posture a little longer (the stance leg keeps the weight)
@@ -369,8 +365,6 @@ class GaitFSM:
                     sw = 1 - sw
                 if self._guard_ok(nxt, sw):
                     self._enter(nxt, sw)
-                    if resume:
-                        self.starting = 1
                 else:
                     if not self.waiting:
                         self.waiting = 1

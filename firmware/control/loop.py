@@ -384,6 +384,7 @@ class Loop:
         # inputs go straight into the controller's io buffer.
         pd = self._pd_io
         traj = plan.traj
+        walk_on = fsm.starting
         for leg in range(2):
             role = 0 if leg == swing else 1
             k = state * 2 + role
@@ -403,7 +404,7 @@ class Loop:
                 ref[1] = 0
                 kd = 0
             kp = plan.kp[k]
-            if fsm.starting:
+            if walk_on:
                 # a walk-on press waits for the back foot (fsm.START_WAIT_MS): the set point is
                 # the end of a double stance, and the double stance's gains carry the weight onto
                 # the front leg there (the static hold's loose P lets the pilot rest on the back

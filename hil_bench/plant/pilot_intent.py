@@ -45,26 +45,12 @@ class PilotBehaviour:
             self.pilot.intent = "stay"
         self._n_fired = 0
 
-    def _walk_torso_deg(self):
-        from firmware import params as P
-        bench = getattr(self.runner, "bench", None)
-        plan = bench.loop.fsm.plan if bench is not None else None
-        values = getattr(plan, "values", None)
-        if values is None:
-            return 0.0
-        return P.to_value(P.P_TORSO_ANGLE_DEG, values[P.P_TORSO_ANGLE_DEG])
-
     def after_tick(self):
         log = self.runner.log
         if self.pilot is None or len(log) == self._n_fired:
             return
         self._n_fired = len(log)
         self.pilot.intent = pilot_intent(log[-1], self.pilot.intent)
-        # Walking, the pilot holds the trunk at the angle the gait was planned for (the running
-        # set's torso_angle_deg, Table 4.2; seed Sec. 4.6: the kinematic nodes are solved "with a
-        # 6 deg torso angle", and "many models consider the torso angle to be constant during
-        # walking"): a clinic trains the pilot to it.  Otherwise upright.
-        self.pilot.torso_target_deg = self._walk_torso_deg() if self.pilot.intent == "walk" else 0.0
         if log[-1][1:] == ("standing", "click backward") and \
                 hasattr(self.plant, "place_chair_behind"):
             self.plant.place_chair_behind()

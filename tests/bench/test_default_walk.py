@@ -83,7 +83,8 @@ def test_no_loaded_swing_knee_unlocks(rep):
     # Since issue 14 (docs/gait.md s.13) the front knee stays locked through double stance and
     # single stance starts only once the back foot is up: no loaded release in double stance or
     # in continuous walking.  The two starts from rest (first step out of standing, single
-    # stance out of static split stance) still can (docs/bench.md s.8): issue 14 open.
+    # stance out of static split stance) wait for evidence since the seventh session, and still
+    # can, rarely (docs/bench.md s.8): issue 14 open.
     ev = rep["gait"]["loaded_knee_unlock_events"]
     assert not [e for e in ev if e["state"] == "double_stance"], ev
     walking = [e for e in ev if e["state"] in ("first_step", "single_stance")
@@ -93,7 +94,8 @@ def test_no_loaded_swing_knee_unlocks(rep):
 
 @pytest.mark.xfail(strict=False, reason="issue 14 open: a swing knee can still be released under "
                    "load at the two starts from rest, the first step out of standing and single "
-                   "stance out of static split stance (docs/bench.md section 8, docs/gait.md s.13)")
+                   "stance out of static split stance (4 in the 50-run campaign, docs/bench.md "
+                   "section 8)")
 def test_no_loaded_knee_unlocks_at_all(rep):
     assert rep["gait"]["loaded_knee_unlocks"] == 0, rep["gait"]["loaded_knee_unlock_events"]
 

@@ -260,27 +260,3 @@ def test_both_plants_share_the_interface():
     with pytest.raises(ValueError):
         make_plant("nope")
 
-
-def test_walking_pilot_holds_the_trunk_at_the_running_sets_torso_angle():
-    # hil_bench/plant/pilot_intent.py: forward in standing or static split stance = walking;
-    # the pilot then holds the trunk at the running set's torso_angle_deg (seed Sec. 4.6: the
-    # walking nodes assume it), upright otherwise.  Stand-ins for the runner and the plan.
-    from types import SimpleNamespace
-
-    from firmware import params as P
-    from hil_bench.plant.pilot_intent import PilotBehaviour
-
-    values = list(P.defaults())
-    values[P.P_TORSO_ANGLE_DEG] = P.from_value(P.P_TORSO_ANGLE_DEG, 9.5)
-    plan = SimpleNamespace(values=values)
-    bench = SimpleNamespace(loop=SimpleNamespace(fsm=SimpleNamespace(plan=plan)))
-    runner = SimpleNamespace(log=[], bench=bench)
-    pilot = PilotModel(800.0, 1.0)
-    behaviour = PilotBehaviour(SimpleNamespace(pilot=pilot), runner)
-    for fired, target in (((1.0, "standing", "click forward"), 9.5),
-                          ((2.0, "static_split_stance", "release forward"), 0.0),
-                          ((3.0, "static_split_stance", "press forward"), 9.5),
-                          ((4.0, "static_split_stance", "click backward"), 0.0)):
-        runner.log.append(fired)
-        behaviour.after_tick()
-        assert pilot.torso_target_deg == pytest.approx(target), fired

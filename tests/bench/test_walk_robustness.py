@@ -61,9 +61,9 @@ def test_standing_is_entered_upright(runs, case):
     assert runs[case]["steps"] >= 1
 
 
-@pytest.mark.xfail(strict=False, reason="issue 14 open: a loaded swing-knee release can still "
-                   "happen when the foot-height evidence comes with an inertially loaded knee "
-                   "(docs/bench.md section 8)")
+@pytest.mark.xfail(strict=False, reason="issue 14 open: 4 loaded releases remain in the 50-run "
+                   "campaign, at the starts from rest (a static split stance that rocks the weight "
+                   "back onto the back leg before the clutch lets go; docs/bench.md section 8)")
 @pytest.mark.parametrize("case", [c["id"] for c in CASES])
 def test_no_loaded_knee_unlock(runs, case):
     assert runs[case]["loaded_knee_unlocks"] == []

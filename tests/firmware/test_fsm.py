@@ -389,30 +389,10 @@ def test_no_lift_ends_the_walk_in_static_split_stance_with_knees_locked():
     assert log[2][2] - log[1][2] == DS_MS + F.LIFT_WAIT_MS
     assert f.lift_timeouts == 1
     assert f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
-    # forward still held: static split stance waits for the back leg to unload, as after a
-    # walk-on press (never lifted here: no start after START_WAIT_MS, both knees locked)
-    assert f.starting
-    rig.run(F.START_WAIT_MS + 5, 1)
-    assert f.state == SSS and not f.starting and f.start_timeouts == 1
-    assert f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
     # a swing foot that never comes down: heel strike after CONTACT_WAIT_MS anyway
     rig, f, log = _walk_with_feet(DS_MS - 60, -1, STEP_MS)
     assert log[1][0] == DOUBLE_STANCE and log[1][2] - log[0][2] == SS_MS + F.CONTACT_WAIT_MS
     assert f.contact_timeouts == 1
-
-
-def test_after_a_lift_timeout_the_walk_goes_on_once_the_back_leg_unloads():
-    rig, f = _walking_rig_with_feet()
-    for _ in range(3 * STEP_MS):
-        f.foot_up = _feet(f, f.t_ms + 1, -1, 0)     # the back foot does not lift in time
-        rig.tick(0, 0, 1, 0)
-        if f.state == SSS:
-            break
-    assert f.state == SSS and f.starting and f.lift_timeouts == 1
-    rig.run(200, 1)
-    f.foot_up = 1 << f.swing                       # the pilot leans onto the front leg
-    rig.run(LEAD_MS + 2, 1)
-    assert f.state == SINGLE_STANCE and f.start_timeouts == 0
 
 
 def test_knees_stay_locked_while_a_step_end_waits():
@@ -483,6 +463,7 @@ def test_walking_on_from_static_split_stance_waits_for_the_back_foot():
     rig, f = _start_waiting_in_split_stance()
     back = f.swing
     assert f.state == SSS and f.starting and not f.releasing
+    assert f.commit_ok(f.plan) == 0               # a knee wait: no parameter commit
     for _ in range(300):
         rig.tick(0, 0, 1, 0)
         assert f.state == SSS and f.knee_cmd[0] == 1 and f.knee_cmd[1] == 1
