@@ -65,7 +65,7 @@ _T_MAX = const(0x20000000)   # t_ms saturates here (6.2 days): stays a small int
 # of a double or single stance is due.
 LIFT_WAIT_MS = const(200)     # double stance -> single stance: the back foot must have lifted
 CONTACT_WAIT_MS = const(150)  # single stance -> double stance: the swing foot should be down
-START_WAIT_MS = const(1000)   # static split stance -> walking on: the back foot must have lifted
+START_WAIT_MS = const(1000)   # static split stance -> walking on: the back leg seen unloaded
 _NO_STATE = const(255)
 
 # Per-state tables, one byte per state (bytes index to an int: no allocation).
@@ -134,8 +134,10 @@ class GaitFSM:
         #                               back knee (0 = not starting)
         self.foot_up = 0
         self.starting = 0             # ms since a walk-on press in static split stance that
-        #                               waits for the back foot to lift (0 = not waiting)
-        self.start_timeouts = 0       # walk-on presses given up: the back foot stayed down
+        #                               waits for the back leg to be seen unloaded (0 = not
+        #                               waiting); foot_up then holds the loop's
+        #                               knee_gate.legs_unloaded() bits
+        self.start_timeouts = 0       # walk-on presses given up: the back leg kept the weight
         self.lift_timeouts = 0        # double stances that ended in static split stance: no lift
         self.contact_timeouts = 0     # single stances that ended with the swing foot still up
         self.fault_reason = FAULT_NONE
@@ -387,7 +389,8 @@ class GaitFSM:
                 if self.releasing > self.plan.unlock_lead_ms:
                     self._enter(SINGLE_STANCE, self.swing)
             elif self.starting:
-                # a walk-on press waits for the back foot to lift (below); both knees locked
+                # a walk-on press waits for the back leg to be seen unloaded (below; foot_up =
+                # the loop's knee_gate.legs_unloaded bits); both knees locked
                 if (self.foot_up >> self.swing) & 1:
                     self.starting = 0
                     self.releasing = 1
@@ -410,9 +413,9 @@ class GaitFSM:
                     # flexes while its knee is still locked presses the straight leg into the
                     # floor and loads it just as the clutch lets go.  So the back knee is let go
                     # first, in static split stance, and the swing starts unlock_lead_ms later;
-                    # and only once the back foot is seen off the floor (the pilot leaning onto
-                    # the front leg), START_WAIT_MS at most: a static split stance can rest on
-                    # the back leg, and a knee let go there drops the pilot.
+                    # and only once the back leg is seen unloaded (the pilot leaning onto the
+                    # front leg), START_WAIT_MS at most: a static split stance can rest on the
+                    # back leg, and a knee let go there drops the pilot.
                     if self.foot_evidence and not (self.foot_up >> sw) & 1:
                         self.starting = 1
                     else:

@@ -285,7 +285,7 @@ class KneeGate:
                 # as the hip flexes the straight leg).  Without it the knee stays locked and the
                 # plan's lock at peak flexion ends the wait: a straight-leg first step, which
                 # clears the floor because it starts beside the stance foot (docs/fsm.md
-                # "First step on foot evidence").  No trip: locked is the safe side here.
+                # "Unlock gate", first step).  No trip: locked is the safe side here.
                 if self.lift_mm[leg] >= LIFT_MM:
                     self.st[leg] = 2
                 else:
