@@ -36,7 +36,6 @@ LIFT_MM = const(5)          # a foot this much above the other one is off the gr
 SEPARATE_MM = const(80)      # ankles at least this far apart: the lever rule applies
 SHARE_MAX_PM = const(350)    # the leg may be unlocked at this share of the weight, per mille
 START_SHARE_PM = const(450)  # a walk-on from static split stance: the back leg's share (below)
-START_SINK_MM = const(1)     # ... and its foot not sinking more than this between evaluations
 WAIT_MAX_MS = const(100)     # a swing unlock held back this long is given up (trip)
 LOADED_PM = const(600)       # double stance: a front leg with this share keeps its knee locked
 SWING_LOADED_PM = const(800) # first step / single stance: a swing leg with this share is held
@@ -132,9 +131,6 @@ class KneeGate:
         self.com_x = 0
         self.share_pm = array("i", [500, 500])
         self.lift_mm = array("i", [0, 0])
-        # legs_unloaded(): the previous evaluation's evidence bits and foot lifts
-        self.ul_prev = 0
-        self.ul_lift = array("i", [0, 0])
 
     def configure(self, values):
         """Background, for use without a plan (tests): the lengths of `values`."""
@@ -214,27 +210,14 @@ class KneeGate:
         with the front leg on 0.75 BW), so the start accepts more than SHARE_MAX_PM.  But not
         while the other foot is LIFT_MM or more up: then this leg carries the pilot wherever the
         centre of mass is (the bench: 0.57 BW on a back leg read 287 per mille, the front foot
-        16 mm in the air).  And only on two evaluations in a row (FEET_EVERY_MS apart) with the
-        foot not sinking by more than START_SINK_MM between them: a pilot rocking back onto the
-        leg shows it lifted on the way down (the bench: 12 mm up at the press, landed 40 ms
-        later, just as the clutch let go under 0.45 BW).  reset_start() forgets the previous
-        evaluation.  Tick-safe; evaluates."""
+        16 mm in the air).  Tick-safe; evaluates."""
         self.measure(meas, plan)
-        raw = 0
         up = 0
         for leg in range(2):
-            bit = 1 << leg
             lift = self.lift_mm[leg]
             if lift >= LIFT_MM or (self.share_pm[leg] <= START_SHARE_PM and lift > -LIFT_MM):
-                raw |= bit
-                if self.ul_prev & bit and lift >= self.ul_lift[leg] - START_SINK_MM:
-                    up |= bit
-            self.ul_lift[leg] = lift
-        self.ul_prev = raw
+                up |= 1 << leg
         return up
-
-    def reset_start(self):
-        self.ul_prev = 0
 
     def unloaded(self, leg):
         """Positive evidence that the leg carries (almost) nothing."""
@@ -258,7 +241,6 @@ class KneeGate:
                 self.st[leg] = 0
                 self.wait_ms[leg] = 0
                 self.skip[leg] = 0
-            self.ul_prev = 0
         if s != F.FIRST_STEP and s != F.SINGLE_STANCE and not (s == F.DOUBLE_STANCE
                                                                 and self.gate_double) \
                 and not (s == F.STATIC_SPLIT_STANCE and fsm.releasing):

@@ -365,9 +365,7 @@ class Loop:
         elif s == F.STATIC_SPLIT_STANCE and (fwd_edge or (fsm.starting
                                                           and fsm.starting % FEET_EVERY_MS == 0)):
             # a walk-on press waits for evidence that the back leg is unloaded: its foot up, or
-            # the lever rule's share, twice in a row (fsm.START_WAIT_MS; knee_gate.legs_unloaded)
-            if fwd_edge:
-                self.gate.reset_start()
+            # the lever rule's share (fsm.START_WAIT_MS; knee_gate.legs_unloaded)
             fsm.foot_up = self.gate.legs_unloaded(meas, fsm.plan)
         self._fsm_step(fwd_edge, back_edge, fwd_held, fault)
         state = fsm.state

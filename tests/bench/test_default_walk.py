@@ -94,7 +94,7 @@ def test_no_loaded_swing_knee_unlocks(rep):
 
 @pytest.mark.xfail(strict=False, reason="issue 14 open: a swing knee can still be released under "
                    "load at the two starts from rest, the first step out of standing and single "
-                   "stance out of static split stance (4 in the 50-run campaign, docs/bench.md "
+                   "stance out of static split stance (3 in the 50-run campaign, docs/bench.md "
                    "section 8)")
 def test_no_loaded_knee_unlocks_at_all(rep):
     assert rep["gait"]["loaded_knee_unlocks"] == 0, rep["gait"]["loaded_knee_unlock_events"]

@@ -61,7 +61,7 @@ def test_standing_is_entered_upright(runs, case):
     assert runs[case]["steps"] >= 1
 
 
-@pytest.mark.xfail(strict=False, reason="issue 14 open: 4 loaded releases remain in the 50-run "
+@pytest.mark.xfail(strict=False, reason="issue 14 open: 3 loaded releases remain in the 50-run "
                    "campaign, at the starts from rest (a static split stance that rocks the weight "
                    "back onto the back leg before the clutch lets go; docs/bench.md section 8)")
 @pytest.mark.parametrize("case", [c["id"] for c in CASES])

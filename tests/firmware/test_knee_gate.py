@@ -143,44 +143,27 @@ def test_first_step_unlock_waits_for_the_foot_to_lift_and_never_trips():
     assert out[L.O_KNEE_CMD] == 2
 
 
-def _unloaded_twice(g, meas):
-    # legs_unloaded() needs the evidence on two evaluations in a row
-    g.reset_start()
-    assert g.legs_unloaded(meas, None) == 0
-    return g.legs_unloaded(meas, None)
-
-
 def test_legs_unloaded_is_positive_evidence_only():
     # the walk-on from static split stance waits for it (fsm.START_WAIT_MS): a foot in the air,
     # or the lever rule's share at most START_SHARE_PM; a loaded or inconclusive leg is not set
     g = _gate()
     over_front = _both_down(g, 5.0, 15000)          # both feet down, trunk over the front foot
-    bits = _unloaded_twice(g, over_front)
+    bits = g.legs_unloaded(over_front, None)
     assert g.share_pm[1] <= G.START_SHARE_PM and bits == 2, (g.share_pm[0], g.share_pm[1], bits)
     over_back = _both_down(g, 20.0, -25000)         # trunk far back over the back (right) foot
-    bits = _unloaded_twice(g, over_back)
+    bits = g.legs_unloaded(over_back, None)
     assert g.share_pm[1] > G.START_SHARE_PM and not bits & 2
     # the front foot in the air: the back leg carries the pilot, whatever the lever rule says
     lt, ls, foot = g.thigh_mm, g.shank_mm, g.foot_mm
     front_up = _meas(30000, -10000, 0, 0, 15000)
-    bits = _unloaded_twice(g, front_up)
+    bits = g.legs_unloaded(front_up, None)
     zf = _lowest_z(15.0, 0, lt, ls, foot)
     zb = _lowest_z(-25.0, 0, lt, ls, foot)
     assert g.share_pm[1] <= G.START_SHARE_PM       # the lever rule alone would say "unloaded"
     assert zf - zb >= G.LIFT_MM and g.lift_mm[1] <= -G.LIFT_MM and not bits & 2, (zf, zb, bits)
     hanging = _meas(-5000, -5000, 0, 40000)         # right knee flexed 40 deg: foot in the air
-    bits = _unloaded_twice(g, hanging)
+    bits = g.legs_unloaded(hanging, None)
     assert g.lift_mm[1] >= G.LIFT_MM and bits == 2
-
-
-def test_legs_unloaded_ignores_a_sinking_foot():
-    # a pilot rocking back onto the back leg: the foot is up but coming down
-    g = _gate()
-    g.reset_start()
-    for hip_r, want in ((-40000, 0), (-38000, 0), (-36500, 0), (-36500, 2)):
-        bits = g.legs_unloaded(_meas(0, hip_r, 0, 30000), None)   # back knee bent, foot up
-        assert g.lift_mm[1] >= G.LIFT_MM
-        assert bits & 2 == want, (hip_r, g.lift_mm[1], bits)
 
 
 def test_swing_unlock_on_a_leg_that_keeps_the_weight_trips_after_the_wait():
