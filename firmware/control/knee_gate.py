@@ -22,7 +22,12 @@
 #                 T_KNEE_GUARD trip: FAULT holds the posture with both knees locked and both feet
 #                 still on the ground (the swing never lifted).  A front-knee unlock in double
 #                 stance that finds its leg loaded is skipped for that step (the knee stays locked
-#                 through the weight transfer, extension free: .skips).
+#                 through the weight transfer, extension free: .skips);
+#   first step    out of standing the feet are side by side: the swing unlock waits for the
+#                 swing foot LIFT_MM up, with no limit and no trip (the plan's lock ends the
+#                 wait: a straight-leg step);
+#   walk-on       legs_unloaded(): the evidence a start from static split stance waits for
+#                 (fsm.START_WAIT_MS), evaluated by the loop, not by apply().
 #
 # Sitting down unlocks both loaded knees on purpose (seed Sec. 4.5: the chair takes the pilot);
 # the gate leaves it alone.  Tick side allocation-free, ints only; configure() is background.
@@ -38,7 +43,7 @@ SHARE_MAX_PM = const(350)    # the leg may be unlocked at this share of the weig
 START_SHARE_PM = const(450)  # a walk-on from static split stance: the back leg's share (below)
 WAIT_MAX_MS = const(100)     # a swing unlock held back this long is given up (trip)
 LOADED_PM = const(600)       # double stance: a front leg with this share keeps its knee locked
-SWING_LOADED_PM = const(800) # first step / single stance: a swing leg with this share is held
+SWING_LOADED_PM = const(800) # single stance: a swing leg with this share is held
 
 # Appendix A (seed Table A.1/A.2): mass per mille of the pilot, centre of mass from the proximal
 # joint per mille of the segment (thigh: 1 - 0.567 from the knee; shank 1 - 0.394 from the
