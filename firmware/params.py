@@ -62,8 +62,10 @@ P_KNEE_LOCK_TIMEOUT_MS = const(20)
 P_FIRST_STEP_FLEXION_EXTRA_DEG = const(21)
 P_TRANSITION_TIME_S = const(22)
 # Controller gains.  Kp of state s (FSM order, firmware/control/fsm.py) and role r (0 = swing /
-# hip 1, 1 = stance / hip 2) is pid P_KP_BASE + 2*s + r; Kd exists only for the 8 active states,
-# look it up in KD_PID[2*s + r] (-1 for static states, which run P only: seed Section 4.4).
+# hip 1, 1 = stance / hip 2) is pid P_KP_BASE + 2*s + r; Kd exists for the 8 active states
+# (P_KD_BASE on, in state order) and, appended later, for the two static states the pilot stands
+# in (standing, static split stance); look it up in KD_PID[2*s + r] (-1: seated and bent
+# forward, which run P only, seed Section 4.4).
 P_KP_BASE = const(23)
 P_KP_SEATED_SWING_NM_PER_DEG = const(23)
 P_KP_SEATED_STANCE_NM_PER_DEG = const(24)
@@ -106,7 +108,12 @@ P_KD_DOUBLE_STANCE_SWING_NMS_PER_DEG = const(59)
 P_KD_DOUBLE_STANCE_STANCE_NMS_PER_DEG = const(60)
 P_KD_FEET_TOGETHER_SWING_NMS_PER_DEG = const(61)
 P_KD_FEET_TOGETHER_STANCE_NMS_PER_DEG = const(62)
-N_PARAMS = const(63)
+# appended in the eighth session (issue 14 item 6): damping for the two standing static states
+P_KD_STANDING_SWING_NMS_PER_DEG = const(63)
+P_KD_STANDING_STANCE_NMS_PER_DEG = const(64)
+P_KD_STATIC_SPLIT_STANCE_SWING_NMS_PER_DEG = const(65)
+P_KD_STATIC_SPLIT_STANCE_STANCE_NMS_PER_DEG = const(66)
+N_PARAMS = const(67)
 
 # The controller's overflow argument (docs/fixed-point.md) rests on these maxima: every Kp row's
 # hi is <= KP_MAX_STORED (20 N*m/deg) and every Kd row's hi <= KD_MAX_STORED (2 N*m*s/deg), far
@@ -326,12 +333,28 @@ TABLE = (
     (P_KD_FEET_TOGETHER_STANCE_NMS_PER_DEG, "kd_feet_together_stance_nms_per_deg",
      "N*m*s/deg", 1000, 0, KD_MAX_STORED, 500,
      "D gain of the stance-role hip in feet_together (active state, tracking PD)"),
+    # Damping of the two standing static states (issue 14 item 6, docs/fsm.md "Static holds").
+    # The seed holds them with P only (Sec. 4.4); on the dynamic plant that P hold swings the
+    # trunk between the pilot's own limits (+-5..10 deg at ~0.6 Hz): the set point is still, so
+    # D only damps motion and does not stiffen the hold.
+    (P_KD_STANDING_SWING_NMS_PER_DEG, "kd_standing_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 500,
+     "D gain of the swing-role hip in standing (static state: damping of the P hold)"),
+    (P_KD_STANDING_STANCE_NMS_PER_DEG, "kd_standing_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 500,
+     "D gain of the stance-role hip in standing (static state: damping of the P hold)"),
+    (P_KD_STATIC_SPLIT_STANCE_SWING_NMS_PER_DEG, "kd_static_split_stance_swing_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 500,
+     "D gain of the swing-role hip in static_split_stance (static state: damping of the P hold)"),
+    (P_KD_STATIC_SPLIT_STANCE_STANCE_NMS_PER_DEG, "kd_static_split_stance_stance_nms_per_deg",
+     "N*m*s/deg", 1000, 0, KD_MAX_STORED, 500,
+     "D gain of the stance-role hip in static_split_stance (static state: damping of the P hold)"),
 )
 # pid of Kp / Kd for FSM state s and role r, indexed [2*s + r] (tick-safe tuple lookups; -1:
-# no Kd, a static state).
+# no Kd: seated, bent forward).
 KP_PID = (23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44,
           45, 46)
-KD_PID = (-1, -1, 47, 48, -1, -1, 49, 50, 51, 52, -1, -1, 53, 54, 55, 56, -1, -1, 57, 58, 59, 60,
+KD_PID = (-1, -1, 47, 48, -1, -1, 49, 50, 51, 52, 63, 64, 53, 54, 55, 56, 65, 66, 57, 58, 59, 60,
           61, 62)
 
 # --- conversions --------------------------------------------------------------------------------
@@ -344,7 +367,7 @@ def defaults():
 
 def by_name(name):
     """pid of the parameter called `name`, or -1 (never raises).  A scan of the table instead of
-    a dict made at import: background only, 63 string compares."""
+    a dict made at import: background only, one string compare per row."""
     for row in TABLE:
         if row[1] == name:
             return row[0]

@@ -400,7 +400,7 @@ class Loop:
                 if self._blend_t < self._blend_ms:
                     ref[0] = self._blend(leg, ref[0])
                 ref[1] = 0
-                kd = 0
+                kd = plan.kd[k]     # 0 in seated / bent forward; the standing holds damp
             kp = plan.kp[k]
             if walk_on:
                 # a walk-on press waits for the back foot (fsm.START_WAIT_MS): the set point is

@@ -88,7 +88,8 @@ def test_stable_ids():
     assert P.P_TRANSITION_TIME_S == 22
     assert P.P_KP_SEATED_SWING_NM_PER_DEG == 23
     assert P.P_KD_SEATED_TO_BENT_SWING_NMS_PER_DEG == 47
-    assert P.N_PARAMS == 63
+    assert P.N_PARAMS == 67
+    assert P.P_KD_STANDING_SWING_NMS_PER_DEG == 63
 
 
 def test_table_4_2_ranges_exactly_as_printed():
@@ -144,7 +145,7 @@ def test_segment_lengths_appendix_a():
 def test_gain_rows():
     kp = [r for r in P.TABLE if r[1].startswith("kp_")]
     kd = [r for r in P.TABLE if r[1].startswith("kd_")]
-    assert len(kp) == 24 and len(kd) == 16
+    assert len(kp) == 24 and len(kd) == 20
     for s in range(12):
         for ri in range(2):
             role = ("swing", "stance")[ri]
@@ -152,18 +153,20 @@ def test_gain_rows():
             assert kpid == P.KP_PID[2 * s + ri] == P.P_KP_BASE + 2 * s + ri
             kdid = P.by_name("kd_%s_%s_nms_per_deg" % (STATES[s], role))
             assert kdid == P.KD_PID[2 * s + ri]
-            if STATES[s] in STATIC:
-                assert kdid == -1            # static states run P only (seed Sec. 4.4)
+            if STATES[s] in ("seated", "bent_forward"):
+                assert kdid == -1            # the chair-side static states run P only (Sec. 4.4)
             else:
-                assert kdid >= 0
+                assert kdid >= 0             # active states; the standing holds are damped
     for r in kp:
         assert r[3] == 1000 and r[4] >= 0 and r[5] <= P.KP_MAX_STORED and r[2] == "N*m/deg"
     for r in kd:
         assert r[3] == 1000 and r[4] >= 0 and r[5] <= P.KD_MAX_STORED and r[2] == "N*m*s/deg"
     # the rows are written out (a literal table, no rows made at import): the Kd rows follow the
     # active states in order from P_KD_BASE, and both roles of a state share their defaults
-    kd_ids = [P.KD_PID[i] for i in range(24) if P.KD_PID[i] >= 0]
-    assert kd_ids == list(range(P.P_KD_BASE, P.P_KD_BASE + 16))
+    active = [i for i in range(24) if STATES[i // 2] not in STATIC]
+    assert [P.KD_PID[i] for i in active] == list(range(P.P_KD_BASE, P.P_KD_BASE + 16))
+    standing = [i for i in range(24) if STATES[i // 2] in ("standing", "static_split_stance")]
+    assert [P.KD_PID[i] for i in standing] == [63, 64, 65, 66]      # appended, ids are stable
     for s in range(12):
         assert P.TABLE[P.KP_PID[2 * s]][6] == P.TABLE[P.KP_PID[2 * s + 1]][6]
         if P.KD_PID[2 * s] >= 0:
