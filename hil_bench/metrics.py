@@ -50,6 +50,11 @@ class Metrics:
         self.toe_steps = []
         # standing: the largest |reference - hip| once standing has lasted STAND_SETTLE_MS
         self.standing_err_max_deg = 0.0
+        # ... and how much the hips moved there: the largest peak-to-peak hip angle of one
+        # standing episode from STAND_SETTLE_MS on (a still hold has ~0, whatever its offset)
+        self.standing_sway_deg = 0.0
+        self._stand_lo = [math.inf, math.inf]
+        self._stand_hi = [-math.inf, -math.inf]
         # supervisor log word changes (t_s, tick, word): fault detection and its latency
         self.fault_events = []
         self._faults_word = 0
@@ -108,11 +113,19 @@ class Metrics:
             elif dur > 0 and (t - self.single_entry) / dur >= 0.75:
                 self.toe_min = min(self.toe_min, c)
                 self.toe_steps[-1] = min(self.toe_steps[-1], c)
+        if st == F.STANDING and fsm.changed:
+            self._stand_lo = [math.inf, math.inf]
+            self._stand_hi = [-math.inf, -math.inf]
         if st == F.STANDING and fsm.t_ms >= STAND_SETTLE_MS:
             for leg in range(2):
-                e = abs(out[L.O_REF_L + leg] / 1000.0 - plant.hip_angle_deg(leg))
+                q = plant.hip_angle_deg(leg)
+                e = abs(out[L.O_REF_L + leg] / 1000.0 - q)
                 if e > self.standing_err_max_deg:
                     self.standing_err_max_deg = e
+                self._stand_lo[leg] = min(self._stand_lo[leg], q)
+                self._stand_hi[leg] = max(self._stand_hi[leg], q)
+                self.standing_sway_deg = max(self.standing_sway_deg,
+                                             self._stand_hi[leg] - self._stand_lo[leg])
         # loaded-knee unlock: the clutch lets go while the knee carries weight
         for leg in range(2):
             eng = bool(b.knee_twins[leg].clutch_engaged)

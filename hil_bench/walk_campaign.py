@@ -202,12 +202,16 @@ def run_one(spec, opts):
         # walk-on presses in static split stance given up: the back leg never showed unloaded
         # (docs/fsm.md "Starting from static split stance"); the pilot rests there, knees locked
         "start_timeouts": int(b.loop.fsm.start_timeouts),
+        # hips that reached their I^2t derating: each stopped the walk at the next static state
+        # (docs/safety.md H4)
+        "thermal_stops": int(b.loop.sup.thermal_stops),
         "loaded_knee_unlocks": metrics.loaded_unlocks,
         "toe_clearance_per_step_m": toe,
         "toe_clearance_min_m": min(toe) if toe else None,
         "heel_strike_speeds_mps": [round(v, 3) for v in metrics.heel_speeds],
         "hip_rms_deg": round(metrics.hip_rms_error_deg(), 3),
         "standing_err_max_deg": round(metrics.standing_err_max_deg, 3),
+        "standing_sway_deg": round(metrics.standing_sway_deg, 3),
         "crutch_impulse_bw_s": round(effort.get("crutch_impulse_bw_s", 0.0), 3),
         "crutch_mean_bw": round(effort.get("crutch_mean_bw", 0.0), 3),
         "torso_torque_rms_nm": round(effort.get("torso_torque_rms_nm", 0.0), 2),
@@ -254,6 +258,9 @@ def evaluate(results):
         "not_back_to_standing": sum(1 for r in ran if r["final_state"] != "standing"),
         "lift_timeouts": sum(r.get("lift_timeouts", 0) for r in ran),
         "start_timeouts": sum(r.get("start_timeouts", 0) for r in ran),
+        "thermal_stops": sum(r.get("thermal_stops", 0) for r in ran),
+        "standing_sway_max_deg": max((r.get("standing_sway_deg", 0.0) for r in ran),
+                                     default=None),
     }
     checks["passed"] = (checks["refused"] == 0 and checks["falls"] == 0
                         and checks["loaded_knee_unlocks"] == 0
@@ -286,23 +293,24 @@ def markdown(results, checks, classes, meta):
                  meta["scenario"], len(results), meta["wall_s"], meta["executor"]), "",
              "| run | seed | H m | M kg | step s | strength | pilot ms | steps | fall | "
              "loaded unlocks (load BW) | min toe per step mm | heel max m/s | hip RMS deg | "
-             "stand err deg | crutch BW*s | torso RMS N*m | end |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "stand err deg | stand sway deg | crutch BW*s | torso RMS N*m | end |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         head = "| %s | %d | %.2f | %.1f | %.2f | %.2f | %.1f |" % (
             r["id"], r["seed"], r["height_m"], r["mass_kg"], r["step_time_s"], r["strength"],
             r["pilot_period_ms"])
         if r.get("refused"):
-            lines.append(head + " refused: %s |" % r["refused"] + " |" * 9)
+            lines.append(head + " refused: %s |" % r["refused"] + " |" * 10)
             continue
         unl = ", ".join("%.2f" % e["load_bw"] for e in r["loaded_knee_unlocks"][:6]) or "0"
         if len(r["loaded_knee_unlocks"]) > 6:
             unl += " (+%d)" % (len(r["loaded_knee_unlocks"]) - 6)
         toe = " ".join("%.0f" % (1000 * t) for t in r["toe_clearance_per_step_m"]) or "-"
-        lines.append(head + " %d | %s | %s | %s | %s | %.2f | %.2f | %.2f | %.1f | %s |" % (
+        lines.append(head + " %d | %s | %s | %s | %s | %.2f | %.2f | %.2f | %.2f | %.1f | %s |" % (
             r["steps"], ("**%s**" % r["fall_reason"]) if r["fall"] else "no", unl, toe,
             "%.2f" % max(r["heel_strike_speeds_mps"]) if r["heel_strike_speeds_mps"] else "-",
-            r["hip_rms_deg"], r["standing_err_max_deg"], r["crutch_impulse_bw_s"],
+            r["hip_rms_deg"], r["standing_err_max_deg"], r.get("standing_sway_deg", 0.0),
+            r["crutch_impulse_bw_s"],
             r["torso_torque_rms_nm"],
             r["final_state"] + (" (%s)" % ",".join(r["trips"]) if r["trips"] else "")))
     lines += ["", "Targets (issue 14): 0 falls, 0 loaded-knee unlocks, toe clearance >= 2 cm on "

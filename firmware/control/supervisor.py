@@ -31,6 +31,7 @@ from firmware.compat import const
 from firmware import params as P
 from firmware import kernels
 from firmware.control import fsm as F
+from firmware.control.controller import F_THERMAL, FLAG_SHIFT, THERMAL_E_WALK
 
 # ---- trips (bit index = position in the `faults` word) ---------------------------------------
 T_HIP_ENC = const(0x0001)      # hip encoder invalid or implausible (range, rate)
@@ -633,8 +634,17 @@ def faults_names(word):
     return trips, warns, (TRIP_NAMES[code - 1] if 0 < code <= N_TRIPS else None)
 
 
+# either hip's controller flags: its torque limit is below peak (I^2t derating)
+_F_THERMAL_LR = F_THERMAL | (F_THERMAL << FLAG_SHIFT)
+
+
 class Supervisor:
-    def __init__(self):
+    def __init__(self, thermal_e=None):
+        # the controller's I^2t state per hip (Controller.thermal_e), read by post(): a derated
+        # hip stops the walk and refuses the next until it has cooled (docs/safety.md H4)
+        self._thermal_e = thermal_e
+        self.cooling = 0           # 1: a hip derated; walking stopped until both cool down
+        self.thermal_stops = 0     # derating onsets since boot (each stopped or refused a walk)
         self.trips = 0             # latched until reset
         # The check results, copied from _s when one of them changes (_R_SYNC): plain attributes,
         # because a property on the class would make every attribute store of the instance
@@ -771,8 +781,10 @@ class Supervisor:
 
     def gate_forward(self, fwd_edge, state):
         """Refuse a new walk (first_step from standing, single_stance from static split stance)
-        while the battery is low or a deferred trip waits.  Returns the edge to pass on."""
-        if fwd_edge and self.block_walk and (state == F.STANDING or state == F.STATIC_SPLIT_STANCE):
+        while the battery is low, a deferred trip waits or a derated hip cools down.  Returns the
+        edge to pass on."""
+        if fwd_edge and (self.block_walk or self.cooling) and (state == F.STANDING
+                                                                or state == F.STATIC_SPLIT_STANCE):
             self.refused_walks += 1
             self.cue = _CUE_LOW_BATTERY if self.warn & (W_LOW_BATT | W_BATT_LINK) else _CUE_REJECTED
             return 0
@@ -896,6 +908,17 @@ class Supervisor:
         live = post_checks(out, s, _K, ctl_flags)
         if live & ~self.trips:
             self._raise(live, st, -1, 0)
+        # thermal derating (the controller's I^2t, H4): not a fault (the drive keeps its
+        # continuous 41.9 N*m) but the walk cannot go on at that torque: stop at the next static
+        # state and refuse a new walk until both hips are below THERMAL_E_WALK
+        if ctl_flags & _F_THERMAL_LR:
+            if not self.cooling:
+                self.cooling = 1
+                self.thermal_stops += 1
+        elif self.cooling:
+            te = self._thermal_e
+            if te is None or (te[0] <= THERMAL_E_WALK and te[1] <= THERMAL_E_WALK):
+                self.cooling = 0
         c = self.cue
         out[_O_CUE] = c
         if c:

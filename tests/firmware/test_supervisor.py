@@ -405,6 +405,78 @@ def test_low_battery_refuses_a_new_walk_only():
     assert sup.stop == 1 and sup.trips == 0, "continuous walking ends at static split stance"
 
 
+# ---- thermal derating (H4) -------------------------------------------------------------------------
+def test_a_derated_hip_stops_walking_until_it_has_cooled():
+    # The real controller's I^2t envelope against an independent float model of it (a first-order
+    # low-pass of torque^2 with the controller's time constant): the supervisor stops and refuses
+    # walking from the first tick the limit is below peak, and allows a walk again only once
+    # both hips' mean-square torque is below (30 N*m)^2 (controller.THERMAL_E_WALK).
+    from firmware.control import controller as C
+    ctl = C.Controller()
+    sup = Supervisor(ctl.thermal_e)
+    fsm = FakeFsm(F.SINGLE_STANCE)
+    out = new_out()
+    a = 1.0 / C.THERMAL_TAU_MS
+    e = 0.0
+    onset = None
+    n = 0
+    while n < 20000 and onset is None:
+        ctl.torque(0, 1000, 0, 60000, 0, 0, 0)       # 60 N*m requested on the left hip
+        tq = ctl.last[0]
+        e += a * (tq * tq - e)
+        sup.post(out, ctl.flags(), fsm)
+        if sup.cooling:
+            onset = n
+        n += 1
+    assert onset is not None and sup.thermal_stops == 1
+    # the taper begins 2**22 below the continuous rating's state (controller.py): ~38.6 N*m RMS
+    assert 37500.0 <= e ** 0.5 <= 39500.0, e ** 0.5
+    assert sup.gate_forward(1, F.STANDING) == 0 and sup.gate_forward(1, SSS) == 0
+    assert sup.gate_forward(1, F.BENT_FORWARD) == 1, "sitting down stays possible"
+    assert sup.refused_walks == 2
+    # rest: 5 N*m held; the walk stays refused until the float model is below 30 N*m RMS
+    cleared = None
+    n = 0
+    while n < 60000 and cleared is None:
+        ctl.torque(0, 1000, 0, 5000, 0, 0, 0)
+        tq = ctl.last[0]
+        e += a * (tq * tq - e)
+        sup.post(out, ctl.flags(), fsm)
+        if not sup.cooling:
+            cleared = e ** 0.5
+        n += 1
+    assert cleared is not None and 29700.0 <= cleared <= 30000.0, cleared
+    assert sup.gate_forward(1, F.STANDING) == 1 and sup.thermal_stops == 1
+
+
+def test_loop_a_derated_hip_ends_continuous_walking_in_static_split_stance():
+    from firmware.control import controller as C
+    lp, hw = make_loop()
+    walk_to_single_stance(lp, hw)         # forward held: continuous walking
+    run_n(lp, 100)
+    lp.ctl.thermal_e[1] = C.THERMAL_E_CONT    # the right hip has reached its continuous rating
+    lp.ctl.thermal_limit[1] = C.TORQUE_CONT_MNM
+    seen = 0
+    n = 0
+    while lp.fsm.state != SSS and n < 5000:
+        lp.tick()
+        lp.background()
+        seen |= 1 << lp.fsm.state
+        n += 1
+    assert lp.fsm.state == SSS and lp.sup.cooling and lp.sup.thermal_stops == 1
+    assert lp.sup.trips == 0, "derating is not a fault"
+    steps = lp.fsm.steps
+    run_n(lp, 1000)                       # forward still held: no new step while hot
+    assert lp.fsm.state == SSS and lp.fsm.steps == steps
+    hw.push(L.EV_FWD_RELEASE)
+    run_n(lp, 10)
+    press(lp, hw, L.EV_FWD_PRESS, L.EV_FWD_RELEASE)
+    run_n(lp, 200)
+    assert lp.fsm.state == SSS and lp.sup.refused_walks >= 1
+    press(lp, hw, L.EV_BACK_PRESS, L.EV_BACK_RELEASE)   # feet together stays possible
+    assert run_until(lp, hw, F.STANDING, 10000)
+
+
 def test_critical_battery_and_alarms_trip_deferred():
     sup, fsm, meas, out = learned_sup()
     fsm.state = F.SINGLE_STANCE
