@@ -368,7 +368,10 @@ class Loop:
             # a walk-on press waits for evidence that the back leg is unloaded: its foot up, or
             # the lever rule's share (fsm.START_WAIT_MS; knee_gate.legs_unloaded)
             fsm.foot_up = self.gate.legs_unloaded(meas, fsm.plan)
+        n_to = fsm.start_timeouts if s == F.STATIC_SPLIT_STANCE else 0
         self._fsm_step(fwd_edge, back_edge, fwd_held, fault)
+        if s == F.STATIC_SPLIT_STANCE and fsm.start_timeouts != n_to:
+            sup.cue = CUE_REJECTED   # a walk-on gave up waiting: the pilot hears why nothing moved
         state = fsm.state
         if state == F.FAULT and fsm.changed:
             # controlled stop: hold the last reference (out still holds it), knees locked

@@ -726,6 +726,28 @@ def test_loop_quiet_through_a_walk():
     assert lp.sup.learned[0] and lp.sup.offset[0] == 12345
 
 
+def test_loop_a_walk_on_that_gives_up_is_cued():
+    # a walk-on press in static split stance whose back leg never shows unloaded gives up after
+    # fsm.START_WAIT_MS (docs/fsm.md "Starting from static split stance"): the pilot gets the
+    # "rejected" cue, as for any refused press
+    from firmware.drivers.feedback import CUE_REJECTED
+    lp, hw = make_loop()
+    stand_up(lp, hw)
+    press(lp, hw, L.EV_FWD_PRESS, L.EV_FWD_RELEASE)
+    assert run_until(lp, hw, SSS, 10000)
+    run_n(lp, 300)
+    lp.gate.legs_unloaded = lambda meas, plan: 0      # the back leg keeps the weight
+    hw.push(L.EV_FWD_PRESS)
+    cues = 0
+    for _ in range(F.START_WAIT_MS + 50):
+        lp.tick()
+        lp.background()
+        if lp.out[L.O_CUE] == CUE_REJECTED:
+            cues += 1
+    assert lp.fsm.state == SSS and lp.fsm.start_timeouts == 1
+    assert cues == 1
+
+
 def test_loop_deferred_trip_finishes_the_step_then_faults_in_static_split_stance():
     lp, hw = make_loop()
     walk_to_single_stance(lp, hw)
