@@ -31,7 +31,7 @@ from firmware.compat import const
 from firmware import params as P
 from firmware import kernels
 from firmware.control import fsm as F
-from firmware.control.controller import F_THERMAL, FLAG_SHIFT, THERMAL_E_WALK
+from firmware.control.controller import THERMAL_E_WALK
 
 # ---- trips (bit index = position in the `faults` word) ---------------------------------------
 T_HIP_ENC = const(0x0001)      # hip encoder invalid or implausible (range, rate)
@@ -634,8 +634,10 @@ def faults_names(word):
     return trips, warns, (TRIP_NAMES[code - 1] if 0 < code <= N_TRIPS else None)
 
 
-# either hip's controller flags: its torque limit is below peak (I^2t derating)
-_F_THERMAL_LR = F_THERMAL | (F_THERMAL << FLAG_SHIFT)
+# controller flags per hip (controller.py: F_SATURATED bit 0, F_THERMAL bit 1, one byte per
+# hip): flags & (flags >> 1) & _BITE has bit 8*leg set when that hip's command was cut at a
+# thermally derated limit
+_BITE = const(0x0101)
 
 
 class Supervisor:
@@ -643,8 +645,8 @@ class Supervisor:
         # the controller's I^2t state per hip (Controller.thermal_e), read by post(): a derated
         # hip stops the walk and refuses the next until it has cooled (docs/safety.md H4)
         self._thermal_e = thermal_e
-        self.cooling = 0           # 1: a hip derated; walking stopped until both cool down
-        self.thermal_stops = 0     # derating onsets since boot (each stopped or refused a walk)
+        self.cooling = 0           # 1: a derated hip cut a command; no walking until both cool
+        self.thermal_stops = 0     # such onsets since boot (each stopped or refused a walk)
         self.trips = 0             # latched until reset
         # The check results, copied from _s when one of them changes (_R_SYNC): plain attributes,
         # because a property on the class would make every attribute store of the instance
@@ -908,10 +910,10 @@ class Supervisor:
         live = post_checks(out, s, _K, ctl_flags)
         if live & ~self.trips:
             self._raise(live, st, -1, 0)
-        # thermal derating (the controller's I^2t, H4): not a fault (the drive keeps its
-        # continuous 41.9 N*m) but the walk cannot go on at that torque: stop at the next static
-        # state and refuse a new walk until both hips are below THERMAL_E_WALK
-        if ctl_flags & _F_THERMAL_LR:
+        # thermal derating (the controller's I^2t, H4) that cuts a command: not a fault (the
+        # drive keeps its continuous 41.9 N*m) but the walk cannot go on at that torque: stop at
+        # the next static state and refuse a new walk until both hips are below THERMAL_E_WALK
+        if ctl_flags & (ctl_flags >> 1) & _BITE:
             if not self.cooling:
                 self.cooling = 1
                 self.thermal_stops += 1

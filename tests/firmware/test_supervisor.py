@@ -409,8 +409,9 @@ def test_low_battery_refuses_a_new_walk_only():
 def test_a_derated_hip_stops_walking_until_it_has_cooled():
     # The real controller's I^2t envelope against an independent float model of it (a first-order
     # low-pass of torque^2 with the controller's time constant): the supervisor stops and refuses
-    # walking from the first tick the limit is below peak, and allows a walk again only once
-    # both hips' mean-square torque is below (30 N*m)^2 (controller.THERMAL_E_WALK).
+    # walking from the first tick the derated limit cuts the command (never while the limit is
+    # still above it), and allows a walk again only once both hips' mean-square torque is below
+    # (30 N*m)^2 (controller.THERMAL_E_WALK).
     from firmware.control import controller as C
     ctl = C.Controller()
     sup = Supervisor(ctl.thermal_e)
@@ -427,10 +428,13 @@ def test_a_derated_hip_stops_walking_until_it_has_cooled():
         sup.post(out, ctl.flags(), fsm)
         if sup.cooling:
             onset = n
+        else:
+            assert tq == 60000, "no stop while the hip still delivers what is asked"
         n += 1
-    assert onset is not None and sup.thermal_stops == 1
-    # the taper begins 2**22 below the continuous rating's state (controller.py): ~38.6 N*m RMS
-    assert 37500.0 <= e ** 0.5 <= 39500.0, e ** 0.5
+    assert onset is not None and sup.thermal_stops == 1 and tq < 60000
+    # the command is cut inside the taper: between ~38.6 N*m RMS, where it begins 2**22 below the
+    # continuous rating's state (controller.py), and the continuous rating 41.9 N*m
+    assert 38000.0 <= e ** 0.5 <= 41900.0, e ** 0.5
     assert sup.gate_forward(1, F.STANDING) == 0 and sup.gate_forward(1, SSS) == 0
     assert sup.gate_forward(1, F.BENT_FORWARD) == 1, "sitting down stays possible"
     assert sup.refused_walks == 2
@@ -456,6 +460,9 @@ def test_loop_a_derated_hip_ends_continuous_walking_in_static_split_stance():
     run_n(lp, 100)
     lp.ctl.thermal_e[1] = C.THERMAL_E_CONT    # the right hip has reached its continuous rating
     lp.ctl.thermal_limit[1] = C.TORQUE_CONT_MNM
+    for _ in range(3):                    # and lags ~4.5 deg: the PD asks more than 41.9 N*m
+        hw.angle[1] -= 1500               # (in plausible steps: < ENC_STEP_MAX_MDEG per tick)
+        run_n(lp, 1)
     seen = 0
     n = 0
     while lp.fsm.state != SSS and n < 5000:
@@ -464,7 +471,7 @@ def test_loop_a_derated_hip_ends_continuous_walking_in_static_split_stance():
         seen |= 1 << lp.fsm.state
         n += 1
     assert lp.fsm.state == SSS and lp.sup.cooling and lp.sup.thermal_stops == 1
-    assert lp.sup.trips == 0, "derating is not a fault"
+    assert lp.sup.trips == 0, ("derating is not a fault", S.faults_names(lp.sup.faults_word()))
     steps = lp.fsm.steps
     run_n(lp, 1000)                       # forward still held: no new step while hot
     assert lp.fsm.state == SSS and lp.fsm.steps == steps
