@@ -162,8 +162,9 @@ TABLE = (
      "stance (20 %) outlasts the clutch's unlock + relock, Ch. 3 footnote (docs/bench.md)"),
     (P_DOUBLE_STANCE_PCT, "double_stance_pct", "%", 100, 500, 2000, 2000,
      "Percent of the step time spent in double stance (literature: about 20 %, Sec. 4.7)"),
-    (P_TIME_TO_MAX_FLEXION_PCT, "time_to_max_flexion_pct", "%", 100, 3500, 6000, 5000,
-     "Percent of the single-stance (swing) time from swing start to peak hip flexion"),
+    (P_TIME_TO_MAX_FLEXION_PCT, "time_to_max_flexion_pct", "%", 100, 3500, 6000, 4000,
+     "Percent of the single-stance (swing) time from swing start to peak hip flexion; default "
+     "40 (the foot clears 2 cm on nearly every step, docs/bench.md s.8)"),
     (P_WALKING_ANGLE_DEG, "walking_angle_deg", "deg", 1000, 0, 10000, 5000,
      "Set point held in static split stance (Table 4.3)"),
     (P_STANDING_ANGLE_DEG, "standing_angle_deg", "deg", 1000, -5000, 20000, 0,
@@ -211,8 +212,10 @@ TABLE = (
     # (2000, 0): the chair carries the pelvis, the hips hold the trunk loosely; seated_to_bent
     # and bent_to_seated (20000, 1000); bent_forward (20000, P); standing_up and sitting_down
     # (8000, 800): stiff enough to rise, compliant enough to let the knees lead; standing
-    # (2000, P): docs/plant.md, quiet standing with 2 N*m/deg; first_step, single_stance and
-    # double_stance (12000, 600); static_split_stance (4000, P); feet_together (8000, 500).
+    # (5000, 500): above the trunk's gravity stiffness per hip (2.5 N*m/deg for the default
+    # pilot, 4.6 for 2.05 m / 130 kg; the seed's loose 2 let it swing, docs/fsm.md "Static
+    # holds"); first_step, single_stance and double_stance (12000, 600); static_split_stance
+    # (4000, 500); feet_together (8000, 500).
     (P_KP_SEATED_SWING_NM_PER_DEG, "kp_seated_swing_nm_per_deg",
      "N*m/deg", 1000, 0, KP_MAX_STORED, 2000,
      "P gain of the swing-role hip in seated (static state: P hold, Sec. 4.4)"),
@@ -244,11 +247,13 @@ TABLE = (
      "N*m/deg", 1000, 0, KP_MAX_STORED, 8000,
      "P gain of the stance-role hip in standing_up (active state: tracking PD)"),
     (P_KP_STANDING_SWING_NM_PER_DEG, "kp_standing_swing_nm_per_deg",
-     "N*m/deg", 1000, 0, KP_MAX_STORED, 2000,
-     "P gain of the swing-role hip in standing (static state: P hold, Sec. 4.4)"),
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 5000,
+     "P gain of the swing-role hip in standing (static state: P hold, Sec. 4.4; above the trunk's "
+     "gravity stiffness, docs/fsm.md)"),
     (P_KP_STANDING_STANCE_NM_PER_DEG, "kp_standing_stance_nm_per_deg",
-     "N*m/deg", 1000, 0, KP_MAX_STORED, 2000,
-     "P gain of the stance-role hip in standing (static state: P hold, Sec. 4.4)"),
+     "N*m/deg", 1000, 0, KP_MAX_STORED, 5000,
+     "P gain of the stance-role hip in standing (static state: P hold, Sec. 4.4; above the trunk's "
+     "gravity stiffness, docs/fsm.md)"),
     (P_KP_SITTING_DOWN_SWING_NM_PER_DEG, "kp_sitting_down_swing_nm_per_deg",
      "N*m/deg", 1000, 0, KP_MAX_STORED, 8000,
      "P gain of the swing-role hip in sitting_down (active state: tracking PD)"),

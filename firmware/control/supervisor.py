@@ -274,6 +274,8 @@ _K = array("i", [
 
 # FSM constants the tick compares against (firmware/control/fsm.py; test_kernels checks them)
 _ST_FAULT = const(12)             # F.FAULT
+_ST_SINGLE = const(9)             # F.SINGLE_STANCE
+_ST_DOUBLE = const(10)            # F.DOUBLE_STANCE
 _FAULT_KNEE_TIMEOUT = const(2)    # F.FAULT_KNEE_TIMEOUT
 
 
@@ -910,10 +912,12 @@ class Supervisor:
         live = post_checks(out, s, _K, ctl_flags)
         if live & ~self.trips:
             self._raise(live, st, -1, 0)
-        # thermal derating (the controller's I^2t, H4) that cuts a command: not a fault (the
-        # drive keeps its continuous 41.9 N*m) but the walk cannot go on at that torque: stop at
-        # the next static state and refuse a new walk until both hips are below THERMAL_E_WALK
-        if ctl_flags & (ctl_flags >> 1) & _BITE:
+        # thermal derating (the controller's I^2t, H4) that cuts a command in continuous
+        # walking: not a fault (the drive keeps its continuous 41.9 N*m) but the walk cannot go
+        # on at that torque: stop at the next static state and refuse a new walk until both
+        # hips are below THERMAL_E_WALK.  (A first step out of standing may cut for a moment
+        # after a stand-up; its limit is back at peak within ~2 s of static split stance.)
+        if ctl_flags & (ctl_flags >> 1) & _BITE and (st == _ST_SINGLE or st == _ST_DOUBLE):
             if not self.cooling:
                 self.cooling = 1
                 self.thermal_stops += 1

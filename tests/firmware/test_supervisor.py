@@ -451,6 +451,15 @@ def test_a_derated_hip_stops_walking_until_it_has_cooled():
         n += 1
     assert cleared is not None and 29700.0 <= cleared <= 30000.0, cleared
     assert sup.gate_forward(1, F.STANDING) == 1 and sup.thermal_stops == 1
+    # the same cut in a first step out of standing does not stop it (docs/safety.md)
+    assert (S._ST_SINGLE, S._ST_DOUBLE) == (F.SINGLE_STANCE, F.DOUBLE_STANCE)
+    sup2 = Supervisor(ctl.thermal_e)
+    fsm.state = F.FIRST_STEP
+    sup2.post(out, 0x0303, fsm)           # both hips cut at a derated limit
+    assert sup2.cooling == 0
+    fsm.state = F.DOUBLE_STANCE
+    sup2.post(out, 0x0300, fsm)           # the right hip, in continuous walking
+    assert sup2.cooling == 1
 
 
 def test_loop_a_derated_hip_ends_continuous_walking_in_static_split_stance():
