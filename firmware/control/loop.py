@@ -144,7 +144,7 @@ class Loop:
         self.fsm = F.GaitFSM(self.plans[0])
         self.fsm.foot_evidence = 1       # the step ends wait for the feet (fsm.LIFT_WAIT_MS)
         self.ctl = Controller()
-        self.sup = Supervisor(self.ctl.thermal_e)
+        self.sup = Supervisor(self.ctl.thermal_e, self.ctl.thermal_limit)
         self.gate = KneeGate()           # knee unlocks wait for an unloaded leg (knee_gate.py)
         self.meas = array("i", [0] * N_MEAS)
         self.out = array("i", [0] * N_OUT)

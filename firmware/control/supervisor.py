@@ -31,7 +31,7 @@ from firmware.compat import const
 from firmware import params as P
 from firmware import kernels
 from firmware.control import fsm as F
-from firmware.control.controller import THERMAL_E_WALK
+from firmware.control.controller import THERMAL_E_WALK, THERMAL_STOP_MNM
 
 # ---- trips (bit index = position in the `faults` word) ---------------------------------------
 T_HIP_ENC = const(0x0001)      # hip encoder invalid or implausible (range, rate)
@@ -643,10 +643,12 @@ _BITE = const(0x0101)
 
 
 class Supervisor:
-    def __init__(self, thermal_e=None):
-        # the controller's I^2t state per hip (Controller.thermal_e), read by post(): a derated
-        # hip stops the walk and refuses the next until it has cooled (docs/safety.md H4)
+    def __init__(self, thermal_e=None, thermal_limit=None):
+        # the controller's I^2t state and torque limit per hip (Controller.thermal_e,
+        # .thermal_limit), read by post(): a derated hip stops the walk and refuses the next
+        # until it has cooled (docs/safety.md H4)
         self._thermal_e = thermal_e
+        self._thermal_limit = thermal_limit
         self.cooling = 0           # 1: a derated hip cut a command; no walking until both cool
         self.thermal_stops = 0     # such onsets since boot (each stopped or refused a walk)
         self.trips = 0             # latched until reset
@@ -912,17 +914,22 @@ class Supervisor:
         live = post_checks(out, s, _K, ctl_flags)
         if live & ~self.trips:
             self._raise(live, st, -1, 0)
-        # thermal derating (the controller's I^2t, H4) that cuts a command in continuous
-        # walking: not a fault (the drive keeps its continuous 41.9 N*m) but the walk cannot go
-        # on at that torque: stop at the next static state and refuse a new walk until both
-        # hips are below THERMAL_E_WALK.  (A first step out of standing may cut for a moment
-        # after a stand-up; its limit is back at peak within ~2 s of static split stance.)
-        if ctl_flags & (ctl_flags >> 1) & _BITE and (st == _ST_SINGLE or st == _ST_DOUBLE):
+        # thermal derating (the controller's I^2t, H4): a hip derated to THERMAL_STOP_MNM or
+        # less (the continuous rating is 41.9 N*m) whose command is cut there in continuous
+        # walking.  Not a fault (the drive
+        # keeps its rating), but the walk cannot go on at that torque: stop at the next static
+        # state and refuse a new walk until both hips are below THERMAL_E_WALK.  A cut higher
+        # in the taper stops nothing: the default walk has them after its first step, and the
+        # limit recovers within ~2 s (docs/safety.md).
+        cut = ctl_flags & (ctl_flags >> 1) & _BITE
+        te = self._thermal_e
+        tl = self._thermal_limit
+        if cut and (st == _ST_SINGLE or st == _ST_DOUBLE) and tl is not None and (
+                (cut & 1 and tl[0] <= THERMAL_STOP_MNM) or (cut >> 8 and tl[1] <= THERMAL_STOP_MNM)):
             if not self.cooling:
                 self.cooling = 1
                 self.thermal_stops += 1
         elif self.cooling:
-            te = self._thermal_e
             if te is None or (te[0] <= THERMAL_E_WALK and te[1] <= THERMAL_E_WALK):
                 self.cooling = 0
         c = self.cue

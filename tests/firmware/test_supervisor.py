@@ -414,7 +414,7 @@ def test_a_derated_hip_stops_walking_until_it_has_cooled():
     # (30 N*m)^2 (controller.THERMAL_E_WALK).
     from firmware.control import controller as C
     ctl = C.Controller()
-    sup = Supervisor(ctl.thermal_e)
+    sup = Supervisor(ctl.thermal_e, ctl.thermal_limit)
     fsm = FakeFsm(F.SINGLE_STANCE)
     out = new_out()
     a = 1.0 / C.THERMAL_TAU_MS
@@ -451,14 +451,20 @@ def test_a_derated_hip_stops_walking_until_it_has_cooled():
         n += 1
     assert cleared is not None and 29700.0 <= cleared <= 30000.0, cleared
     assert sup.gate_forward(1, F.STANDING) == 1 and sup.thermal_stops == 1
-    # the same cut in a first step out of standing does not stop it (docs/safety.md)
+    # the same cut in a first step out of standing does not stop it, nor a cut higher in the
+    # taper (docs/safety.md)
     assert (S._ST_SINGLE, S._ST_DOUBLE) == (F.SINGLE_STANCE, F.DOUBLE_STANCE)
-    sup2 = Supervisor(ctl.thermal_e)
+    sup2 = Supervisor(ctl.thermal_e, ctl.thermal_limit)
+    ctl.thermal_limit[0] = ctl.thermal_limit[1] = C.THERMAL_STOP_MNM
     fsm.state = F.FIRST_STEP
     sup2.post(out, 0x0303, fsm)           # both hips cut at a derated limit
     assert sup2.cooling == 0
     fsm.state = F.DOUBLE_STANCE
-    sup2.post(out, 0x0300, fsm)           # the right hip, in continuous walking
+    ctl.thermal_limit[1] = C.THERMAL_STOP_MNM + 1000
+    sup2.post(out, 0x0300, fsm)           # the right hip, still above the stop level
+    assert sup2.cooling == 0
+    ctl.thermal_limit[1] = C.THERMAL_STOP_MNM
+    sup2.post(out, 0x0300, fsm)           # the right hip, down to it, in continuous walking
     assert sup2.cooling == 1
 
 
