@@ -202,9 +202,6 @@ def run_one(spec, opts):
         # walk-on presses in static split stance given up: the back leg never showed unloaded
         # (docs/fsm.md "Starting from static split stance"); the pilot rests there, knees locked
         "start_timeouts": int(b.loop.fsm.start_timeouts),
-        # hips that reached their I^2t derating: each stopped the walk at the next static state
-        # (docs/safety.md H4)
-        "thermal_stops": int(b.loop.sup.thermal_stops),
         "loaded_knee_unlocks": metrics.loaded_unlocks,
         "toe_clearance_per_step_m": toe,
         "toe_clearance_min_m": min(toe) if toe else None,
@@ -258,7 +255,6 @@ def evaluate(results):
         "not_back_to_standing": sum(1 for r in ran if r["final_state"] != "standing"),
         "lift_timeouts": sum(r.get("lift_timeouts", 0) for r in ran),
         "start_timeouts": sum(r.get("start_timeouts", 0) for r in ran),
-        "thermal_stops": sum(r.get("thermal_stops", 0) for r in ran),
         "standing_sway_max_deg": max((r.get("standing_sway_deg", 0.0) for r in ran),
                                      default=None),
     }

@@ -59,13 +59,6 @@ THERMAL_E_CONT = const(27431406)
 # taper that starts only above the rating would settle above it.
 _TAPER_BITS = const(22)
 THERMAL_E_TAPER = const(23237102)   # THERMAL_E_CONT - 2**22
-# A walk the supervisor stopped for derating may start again once both hips' I^2t state is back
-# below this: 30 N*m RMS ((30000 >> 3)**2), ~8 N*m below where the taper begins (38.6 N*m), so a
-# walk does not restart on a hip that derates again one step later (docs/safety.md H4).
-THERMAL_E_WALK = const(14062500)
-# ... and it stops a walk when a hip's limit is down to this and still cuts the command in
-# single or double stance: the last ~16 % of the taper, where no step's torque fits any more
-THERMAL_STOP_MNM = const(60000)
 _TAPER_TO_Q15 = const(7)            # 2**22 >> 7 == 2**15
 _TAPER_SPAN = const(110100)         # TORQUE_PEAK_MNM - TORQUE_CONT_MNM
 

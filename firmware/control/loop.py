@@ -144,7 +144,7 @@ class Loop:
         self.fsm = F.GaitFSM(self.plans[0])
         self.fsm.foot_evidence = 1       # the step ends wait for the feet (fsm.LIFT_WAIT_MS)
         self.ctl = Controller()
-        self.sup = Supervisor(self.ctl.thermal_e, self.ctl.thermal_limit)
+        self.sup = Supervisor()
         self.gate = KneeGate()           # knee unlocks wait for an unloaded leg (knee_gate.py)
         self.meas = array("i", [0] * N_MEAS)
         self.out = array("i", [0] * N_OUT)
@@ -334,21 +334,20 @@ class Loop:
         # 3. supervisor (firmware/control/supervisor.py, docs/safety.md): checks the inputs,
         # sanitises the hip angles in meas, latches trips and picks the reaction for this state:
         # fault -> FAULT now; stop -> finish the step (no continuous walking, stop request);
-        # block_walk -> no new first step / single stance; cooling (a hip derated by its I^2t
-        # envelope) -> both: stop at the next static state, no new walk until it has cooled.
+        # block_walk -> no new first step / single stance.
         sup = self.sup
         sup.back_held = self._back_held
         sup.fwd_held = self._fwd_held
         fault = self._sup_pre(meas, out, fsm)
         self.fault_bits = sup.trips
         fwd_held = self._fwd_held
-        if sup.stop or sup.cooling:
+        if sup.stop:
             fwd_held = 0
             s = fsm.state
             if s == F.FIRST_STEP or s == F.SINGLE_STANCE or s == F.DOUBLE_STANCE:
                 fsm.stop_request = 1
         fwd_edge = self._sup_gate(fwd_edge, fsm.state)
-        if (fsm.releasing or fsm.starting) and (sup.block_walk or sup.stop or sup.cooling):
+        if (fsm.releasing or fsm.starting) and (sup.block_walk or sup.stop):
             # a walk that is letting its back knee go (fsm.py) and that the supervisor would now
             # refuse: it does not start, and the knee locks again
             fsm.cancel_release()

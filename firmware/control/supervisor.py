@@ -31,7 +31,6 @@ from firmware.compat import const
 from firmware import params as P
 from firmware import kernels
 from firmware.control import fsm as F
-from firmware.control.controller import THERMAL_E_WALK, THERMAL_STOP_MNM
 
 # ---- trips (bit index = position in the `faults` word) ---------------------------------------
 T_HIP_ENC = const(0x0001)      # hip encoder invalid or implausible (range, rate)
@@ -274,8 +273,6 @@ _K = array("i", [
 
 # FSM constants the tick compares against (firmware/control/fsm.py; test_kernels checks them)
 _ST_FAULT = const(12)             # F.FAULT
-_ST_SINGLE = const(9)             # F.SINGLE_STANCE
-_ST_DOUBLE = const(10)            # F.DOUBLE_STANCE
 _FAULT_KNEE_TIMEOUT = const(2)    # F.FAULT_KNEE_TIMEOUT
 
 
@@ -636,21 +633,8 @@ def faults_names(word):
     return trips, warns, (TRIP_NAMES[code - 1] if 0 < code <= N_TRIPS else None)
 
 
-# controller flags per hip (controller.py: F_SATURATED bit 0, F_THERMAL bit 1, one byte per
-# hip): flags & (flags >> 1) & _BITE has bit 8*leg set when that hip's command was cut at a
-# thermally derated limit
-_BITE = const(0x0101)
-
-
 class Supervisor:
-    def __init__(self, thermal_e=None, thermal_limit=None):
-        # the controller's I^2t state and torque limit per hip (Controller.thermal_e,
-        # .thermal_limit), read by post(): a derated hip stops the walk and refuses the next
-        # until it has cooled (docs/safety.md H4)
-        self._thermal_e = thermal_e
-        self._thermal_limit = thermal_limit
-        self.cooling = 0           # 1: a derated hip cut a command; no walking until both cool
-        self.thermal_stops = 0     # such onsets since boot (each stopped or refused a walk)
+    def __init__(self):
         self.trips = 0             # latched until reset
         # The check results, copied from _s when one of them changes (_R_SYNC): plain attributes,
         # because a property on the class would make every attribute store of the instance
@@ -787,10 +771,8 @@ class Supervisor:
 
     def gate_forward(self, fwd_edge, state):
         """Refuse a new walk (first_step from standing, single_stance from static split stance)
-        while the battery is low, a deferred trip waits or a derated hip cools down.  Returns the
-        edge to pass on."""
-        if fwd_edge and (self.block_walk or self.cooling) and (state == F.STANDING
-                                                                or state == F.STATIC_SPLIT_STANCE):
+        while the battery is low or a deferred trip waits.  Returns the edge to pass on."""
+        if fwd_edge and self.block_walk and (state == F.STANDING or state == F.STATIC_SPLIT_STANCE):
             self.refused_walks += 1
             self.cue = _CUE_LOW_BATTERY if self.warn & (W_LOW_BATT | W_BATT_LINK) else _CUE_REJECTED
             return 0
@@ -914,24 +896,6 @@ class Supervisor:
         live = post_checks(out, s, _K, ctl_flags)
         if live & ~self.trips:
             self._raise(live, st, -1, 0)
-        # thermal derating (the controller's I^2t, H4): a hip derated to THERMAL_STOP_MNM or
-        # less (the continuous rating is 41.9 N*m) whose command is cut there in continuous
-        # walking.  Not a fault (the drive
-        # keeps its rating), but the walk cannot go on at that torque: stop at the next static
-        # state and refuse a new walk until both hips are below THERMAL_E_WALK.  A cut higher
-        # in the taper stops nothing: the default walk has them after its first step, and the
-        # limit recovers within ~2 s (docs/safety.md).
-        cut = ctl_flags & (ctl_flags >> 1) & _BITE
-        te = self._thermal_e
-        tl = self._thermal_limit
-        if cut and (st == _ST_SINGLE or st == _ST_DOUBLE) and tl is not None and (
-                (cut & 1 and tl[0] <= THERMAL_STOP_MNM) or (cut >> 8 and tl[1] <= THERMAL_STOP_MNM)):
-            if not self.cooling:
-                self.cooling = 1
-                self.thermal_stops += 1
-        elif self.cooling:
-            if te is None or (te[0] <= THERMAL_E_WALK and te[1] <= THERMAL_E_WALK):
-                self.cooling = 0
         c = self.cue
         out[_O_CUE] = c
         if c:

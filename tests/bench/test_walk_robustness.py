@@ -9,7 +9,7 @@ parallel (about 1-2 min of wall time on 2 cores).  What must hold on every one: 
 fall, and either the walk completes or the firmware stopped it one of the documented safe ways
 (FAULT from the knee gate, docs/fsm.md "Unlock gate"; static split stance when a back foot did not
 lift, "Foot evidence at the step ends", or when a walk-on found the back leg loaded, "Starting from
-static split stance"; a walk stopped by a thermally derated hip, docs/safety.md).  The campaign-wide targets are
+static split stance").  The campaign-wide targets are
 `make walk-campaign`'s.
 """
 
@@ -50,12 +50,9 @@ def test_no_fall_and_a_safe_end(runs, case):
         # the other ones: a back foot that did not lift ended the walk in static split stance,
         # or a walk-on press there found the back leg still loaded; both knees locked
         # (docs/fsm.md "Foot evidence at the step ends", "Starting from static split stance")
-        # or a thermally derated hip stopped the walk there (docs/safety.md "Thermal derating")
-        assert r["lift_timeouts"] + r["start_timeouts"] + r["thermal_stops"] >= 1, r
+        assert r["lift_timeouts"] + r["start_timeouts"] >= 1, r
     else:
-        # a walk cut short by a derated hip ends standing too, with fewer steps
-        assert r["final_state"] == "standing", r["final_state"]
-        assert r["steps"] >= 8 or r["thermal_stops"] >= 1, (r["steps"], r["thermal_stops"])
+        assert r["final_state"] == "standing" and r["steps"] >= 8, (r["final_state"], r["steps"])
 
 
 @pytest.mark.parametrize("case", [c["id"] for c in CASES])
