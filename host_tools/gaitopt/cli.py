@@ -2,12 +2,17 @@
 
     gait optimize (--pilot FILE | --height M --mass KG) [--step-length M] [--step-time S]
                   [--torque-margin NM] [--clearance-margin M] [--pilot-rms-max NM]
-                  [--max-iter N] --out FILE.toml [--report FILE.json]
+                  [--max-iter N] [--bench-refine [--bench-budget S]]
+                  --out FILE.toml [--report FILE.json]
     gait reproduce [--out DIR] [--quick]      the seed's Chapter 5 runs and figures
 
 optimize writes a parameter file that `params push` accepts (validated by firmware/params.py
 validate, the same table) and a JSON report; it exits 1 and writes no parameter file when the
-solver did not converge to a set that meets every constraint.
+solver did not converge to a set that meets every constraint.  With --bench-refine the model's
+optimum is the start of a bench-in-the-loop search (refine.py: walk scenario runs on the dynamic
+plant, within --bench-budget seconds for the whole command, default 300 = the issue's 5 min per
+pilot); the file is then the best set that beats the default set on the bench under its
+constraints, and exit 1 (no file) when no evaluated set does.
 """
 import json
 import math
@@ -88,8 +93,11 @@ def _summary(r):
 
 
 def cmd_optimize(args):
+    import time
+
     from host_tools.gaitopt import cycle as C
 
+    t_command = time.perf_counter()
     values = _values_for(args)
     if args.max_iter < 1:
         raise UsageError("--max-iter must be at least 1")
@@ -119,6 +127,13 @@ def cmd_optimize(args):
     new = sol["values"]
     problems = paramfile.check(new)
     converged = sol["converged"] and not problems
+    refined = None
+    if converged and args.bench_refine:
+        from host_tools.gaitopt import refine as RF
+        say("  bench refinement (walk scenario, seed %d, budget %.0f s for the command)"
+            % (RF.REFINE_SEED, args.bench_budget))
+        ref = RF.Refinement(values, new, budget_s=args.bench_budget, progress=say)
+        refined = ref.solve(t_start=t_command)
     report = {
         "pilot": {"height_m": h, "mass_kg": m},
         "solver": {"method": "scipy.optimize COBYLA", "success": sol["success"],
@@ -138,6 +153,38 @@ def cmd_optimize(args):
         "parameter_file": os.path.abspath(args.out) if converged else None,
         "validation": problems,
     }
+    if refined is not None:
+        report["model_parameters"] = report["parameters"]
+        report["bench_refinement"] = {
+            "method": "scipy.optimize COBYLA over %s, bench runs of %s (seed %d) as evaluations"
+                      % (", ".join(P.TABLE[p][1] for p in RF.REFINE_DECISION),
+                         os.path.relpath(RF.WALK_SCENARIO, RF.ROOT), RF.REFINE_SEED),
+            "constraints": "against the default set on the same run: no fall, no loaded-knee "
+                           "unlock, every step, ended standing; crutch impulse and torso torque "
+                           "RMS no higher, minimum mid-swing toe clearance no lower; hip torque "
+                           "RMS lower",
+            "stopped": refined["stopped"], "bench_runs": refined["bench_runs"],
+            "seconds": refined["seconds"], "budget_s": args.bench_budget,
+            "reference": refined["reference"], "best": refined["best"],
+            "history": refined["history"]}
+        if refined["best_values"] is None:
+            converged = False
+            report["converged"] = False
+            report["parameter_file"] = None
+        else:
+            new = refined["best_values"]
+            problems = paramfile.check(new)
+            converged = not problems
+            report["parameters"] = {P.TABLE[p][1]: P.to_value(p, new[p]) for p in C.DECISION}
+            report["parameter_file"] = os.path.abspath(args.out) if converged else None
+            report["validation"] = problems
+            try:   # what the model says of the refined set (its constraints may now be missed)
+                rm = prob.cm.evaluate(new)
+                report["bench_refinement"]["model_of_refined"] = _summary(rm)
+                report["bench_refinement"]["model_margins_of_refined"] = {
+                    k: round(float(v), 4) for k, v in prob.margins(rm).items()}
+            except C.Infeasible as e:
+                report["bench_refinement"]["model_of_refined"] = {"infeasible": str(e)}
     rpath = args.report or (os.path.splitext(args.out)[0] + ".report.json")
     with open(rpath, "w", encoding="utf-8") as f:
         json.dump(report, f, indent=1)
@@ -152,7 +199,8 @@ def cmd_optimize(args):
     say("  margins: " + ", ".join("%s %+.3g" % kv for kv in report["margins"].items()))
     if not converged:
         why = problems[0] if problems else ("constraints not met" if not sol["feasible"]
-                                            else sol["message"])
+                                            else "no set beat the default set on the bench"
+                                            if refined is not None else sol["message"])
         print("gait optimize: did not converge (%s, %d evaluations); no parameter file written; "
               "report %s" % (why, sol["iterations"], rpath), file=sys.stderr)
         return EXIT_NOT_CONVERGED  # an older file at --out is left as it was
@@ -162,7 +210,18 @@ def cmd_optimize(args):
                  o["hip_peak_nm"]),
               "COBYLA %d evaluations, %.1f s; report %s" % (sol["iterations"], sol["seconds"],
                                                             os.path.basename(rpath))]
+    if refined is not None:
+        b, r0 = refined["best"], refined["reference"]
+        header.append("bench-refined (walk scenario, seed %d): bench hip RMS %.2f -> %.2f N m, "
+                      "%d bench runs, %.0f s" % (RF.REFINE_SEED, r0["hip_rms_nm"], b["hip_rms_nm"],
+                                                 refined["bench_runs"], refined["seconds"]))
     paramfile.write(args.out, paramfile.dumps(new, header=header))
+    if refined is not None:
+        print("gait optimize: wrote %s (bench-refined: bench hip RMS %.2f -> %.2f N m on the walk "
+              "scenario, seed %d), report %s" % (args.out, refined["reference"]["hip_rms_nm"],
+                                                  refined["best"]["hip_rms_nm"], RF.REFINE_SEED,
+                                                  rpath))
+        return 0
     print("gait optimize: wrote %s (hip RMS %.2f -> %.2f N m in the model), report %s"
           % (args.out, prob.baseline["hip_rms_nm"], o["hip_rms_nm"], rpath))
     return 0
@@ -200,6 +259,12 @@ def register(sub):
     o.add_argument("--max-iter", type=int, default=300, metavar="N",
                    help="cap on the solver's cost evaluations (default 300; COBYLA uses at least "
                    "one per parameter + 2)")
+    o.add_argument("--bench-refine", action="store_true",
+                   help="refine the model's optimum on the bench (walk scenario runs on the "
+                   "dynamic plant, derivative-free; docs/optimal_gaits.md)")
+    o.add_argument("--bench-budget", type=float, default=300.0, metavar="S",
+                   help="wall-time budget of the whole command with --bench-refine (default "
+                   "300 s)")
     o.add_argument("--out", required=True, metavar="FILE.toml", help="parameter file to write")
     o.add_argument("--report", metavar="FILE.json", help="report (default FILE.report.json)")
     o.add_argument("--quiet", action="store_true", help="no progress output")

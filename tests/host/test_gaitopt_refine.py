@@ -1,0 +1,105 @@
+"""host_tools/gaitopt/refine.py: the bench-in-the-loop refinement's logic, with stand-in
+evaluations (the bench runs themselves belong to `make gait-optimize`, not the default tests).
+
+Independent references: an analytic bowl whose constrained minimum is known in closed form
+(the search must move toward it and never return a set that misses a constraint), the
+parameter table's ranges and resolution (firmware/params.py), and a clock for the budget.
+"""
+import math
+
+import pytest
+
+from firmware import params as P
+from host_tools.gaitopt import refine as RF
+
+
+def _run(hip, falls=0, unlocks=0, steps=8, toe=0.012, crutch=5.0, torso=20.0, final="standing"):
+    return {"steps": steps, "falls": falls, "loaded_knee_unlocks": unlocks, "final_state": final,
+            "min_toe_clearance_m": toe, "crutch_impulse_bw_s": crutch,
+            "torso_torque_rms_nm": torso, "hip_rms_nm": hip, "hip_peak_nm": 100.0,
+            "min_steps": 8, "expected_final": "standing", "wall_s": 1.0}
+
+
+def test_margins_judge_each_bench_criterion_against_the_reference():
+    ref = _run(40.0)
+    assert RF.better(_run(39.0), ref)
+    assert not RF.better(_run(40.0), ref)                  # equal is not lower
+    assert not RF.better(_run(30.0, falls=1), ref)
+    assert not RF.better(_run(30.0, unlocks=1), ref)
+    assert not RF.better(_run(30.0, steps=7), ref)
+    assert not RF.better(_run(30.0, final="static_split_stance"), ref)
+    assert not RF.better(_run(30.0, crutch=5.01), ref)
+    assert not RF.better(_run(30.0, torso=20.01), ref)
+    assert not RF.better(_run(30.0, toe=0.0119), ref)
+    assert not RF.better(_run(None), ref)
+    m = RF.margins(_run(39.0, toe=0.010, crutch=4.0), ref)
+    assert m["toe_clearance_m"] == pytest.approx(-0.002)
+    assert m["crutch_impulse_bw_s"] == pytest.approx(1.0)
+
+
+def _bowl(target_flex, target_torso, toe_floor_flex):
+    """A stand-in bench: hip RMS a bowl in (flexion, torso) with its minimum at the target;
+    toe clearance falls with lower flexion and misses the reference's below toe_floor_flex."""
+    calls = []
+
+    def evaluate(v):
+        calls.append(list(v))
+        f = P.to_value(P.P_MAX_HIP_FLEXION_DEG, v[P.P_MAX_HIP_FLEXION_DEG])
+        t = P.to_value(P.P_TORSO_ANGLE_DEG, v[P.P_TORSO_ANGLE_DEG])
+        hip = 30.0 + 0.05 * (f - target_flex) ** 2 + 0.2 * (t - target_torso) ** 2
+        toe = 0.012 + 0.001 * (f - toe_floor_flex)
+        return _run(hip, toe=toe)
+    return evaluate, calls
+
+
+def test_search_improves_on_the_start_and_respects_the_constraint():
+    ref_values = P.defaults()              # flexion 35, torso 6
+    start = list(ref_values)
+    start[P.P_MAX_HIP_FLEXION_DEG] = P.from_value(P.P_MAX_HIP_FLEXION_DEG, 33.0)
+    # unconstrained minimum at flexion 25, torso 2; the toe constraint (clearance no lower than
+    # the reference's, i.e. flexion >= 35 here) binds: the constrained optimum is flexion 35,
+    # torso 2, hip RMS 30 + 0.05 * 100 = 35
+    evaluate, calls = _bowl(25.0, 2.0, 35.0)
+    r = RF.Refinement(ref_values, start, budget_s=1e9, evaluate=evaluate).solve()
+    ref = r["reference"]
+    assert ref["hip_rms_nm"] == pytest.approx(30.0 + 0.05 * 100 + 0.2 * 16)
+    best = r["best"]
+    assert best is not None and RF.meets(best, ref)
+    f = P.to_value(P.P_MAX_HIP_FLEXION_DEG, r["best_values"][P.P_MAX_HIP_FLEXION_DEG])
+    t = P.to_value(P.P_TORSO_ANGLE_DEG, r["best_values"][P.P_TORSO_ANGLE_DEG])
+    assert f >= 35.0 - 1e-9
+    assert best["hip_rms_nm"] < 35.0 + 0.5          # within 0.5 N m of the constrained optimum
+    assert t == pytest.approx(2.0, abs=1.2)
+    # every evaluated set is a valid device set, inside Table 4.2, and only the decision moved
+    for v in calls:
+        assert P.validate(v) == []
+        assert all(v[i] == ref_values[i] or i in RF.REFINE_DECISION
+                   or i == P.P_MAX_HIP_FLEXION_DEG for i in range(len(v)))
+    assert len({tuple(v) for v in calls}) == len(calls)   # no set run twice
+
+
+def test_no_better_set_returns_none():
+    # the reference is the bowl's minimum: nothing can beat it
+    evaluate, _ = _bowl(35.0, 6.0, 0.0)
+    start = P.defaults()
+    start[P.P_TORSO_ANGLE_DEG] = P.from_value(P.P_TORSO_ANGLE_DEG, 4.0)
+    r = RF.Refinement(P.defaults(), start, budget_s=1e9, evaluate=evaluate).solve()
+    assert r["best_values"] is None and r["best"] is None
+
+
+def test_budget_stops_the_search(monkeypatch):
+    clock = [0.0]
+    monkeypatch.setattr(RF.time, "perf_counter", lambda: clock[0])
+    evaluate0, calls = _bowl(40.0, 10.0, 0.0)   # COBYLA's first steps (+) go downhill
+
+    def evaluate(v):
+        clock[0] += 30.0                    # each bench run takes 30 s
+        r = evaluate0(v)
+        r["wall_s"] = 30.0
+        return r
+    r = RF.Refinement(P.defaults(), P.defaults(), budget_s=100.0, evaluate=evaluate).solve(
+        t_start=0.0)
+    # runs start only while elapsed + the last run's length fits: 0, 30, 60 -> 3 runs, 90 s
+    assert r["stopped"] == "budget spent"
+    assert len(calls) == 3 and clock[0] <= 100.0
+    assert r["best"] is not None                  # the bowl's slope found a better set already
