@@ -128,11 +128,18 @@ def cmd_optimize(args):
     problems = paramfile.check(new)
     converged = sol["converged"] and not problems
     refined = None
-    if converged and args.bench_refine:
+    model_converged = converged
+    if args.bench_refine:
+        # the search starts at the model's optimum when the model converged; otherwise (and
+        # when the bench prefers it) at the starting set (refine.Refinement.solve)
         from host_tools.gaitopt import refine as RF
-        say("  bench refinement (walk scenario, seed %d, budget %.0f s for the command)"
-            % (RF.REFINE_SEED, args.bench_budget))
-        ref = RF.Refinement(values, new, budget_s=args.bench_budget, progress=say)
+        say("  bench refinement (%s, seeds %s, budget %.0f s for the command)%s"
+            % (os.path.relpath(RF.WALK_SCENARIO, RF.ROOT), "/".join(map(str, RF.REFINE_SEEDS)),
+               args.bench_budget,
+               "" if converged else ": the model did not converge, the search starts at the "
+               "starting set"))
+        ref = RF.Refinement(values, new if converged else values, budget_s=args.bench_budget,
+                            progress=say)
         refined = ref.solve(t_start=t_command)
     report = {
         "pilot": {"height_m": h, "mass_kg": m},
@@ -154,16 +161,17 @@ def cmd_optimize(args):
         "validation": problems,
     }
     if refined is not None:
-        report["model_parameters"] = report["parameters"]
+        report["model_converged"] = model_converged
+        report["model_parameters"] = report["parameters"] if model_converged else None
         report["bench_refinement"] = {
-            "method": "scipy.optimize COBYLA over %s, bench runs of %s (seed %d) as evaluations"
+            "method": "scipy.optimize COBYLA over %s, bench runs of %s (seed %s) as evaluations"
                       % (", ".join(P.TABLE[p][1] for p in RF.REFINE_DECISION),
-                         os.path.relpath(RF.WALK_SCENARIO, RF.ROOT), RF.REFINE_SEED),
+                         os.path.relpath(RF.WALK_SCENARIO, RF.ROOT), refined["seed"]),
             "constraints": "against the default set on the same run: no fall, no loaded-knee "
                            "unlock, every step, ended standing; crutch impulse and torso torque "
-                           "RMS no higher, minimum mid-swing toe clearance no lower; hip torque "
-                           "RMS lower",
-            "stopped": refined["stopped"], "bench_runs": refined["bench_runs"],
+                           "RMS no higher, minimum mid-swing toe clearance no lower, hip torque "
+                           "RMS within the drive's continuous 41.9 N m; hip torque RMS lower",
+            "start": refined["start"], "stopped": refined["stopped"], "bench_runs": refined["bench_runs"],
             "seconds": refined["seconds"], "budget_s": args.bench_budget,
             "reference": refined["reference"], "best": refined["best"],
             "history": refined["history"]}
@@ -198,9 +206,12 @@ def cmd_optimize(args):
                    ph["hip_rms_nm"][roles[1]]))
     say("  margins: " + ", ".join("%s %+.3g" % kv for kv in report["margins"].items()))
     if not converged:
-        why = problems[0] if problems else ("constraints not met" if not sol["feasible"]
-                                            else "no set beat the default set on the bench"
-                                            if refined is not None else sol["message"])
+        if refined is not None:
+            why = problems[0] if problems else ("no set beat the default set on the bench: %s"
+                                                % refined["stopped"])
+        else:
+            why = problems[0] if problems else ("constraints not met" if not sol["feasible"]
+                                                else sol["message"])
         print("gait optimize: did not converge (%s, %d evaluations); no parameter file written; "
               "report %s" % (why, sol["iterations"], rpath), file=sys.stderr)
         return EXIT_NOT_CONVERGED  # an older file at --out is left as it was
@@ -212,14 +223,14 @@ def cmd_optimize(args):
                                                             os.path.basename(rpath))]
     if refined is not None:
         b, r0 = refined["best"], refined["reference"]
-        header.append("bench-refined (walk scenario, seed %d): bench hip RMS %.2f -> %.2f N m, "
-                      "%d bench runs, %.0f s" % (RF.REFINE_SEED, r0["hip_rms_nm"], b["hip_rms_nm"],
+        header.append("bench-refined (default scenario, seed %d): bench hip RMS %.2f -> %.2f N m, "
+                      "%d bench runs, %.0f s" % (refined["seed"], r0["hip_rms_nm"], b["hip_rms_nm"],
                                                  refined["bench_runs"], refined["seconds"]))
     paramfile.write(args.out, paramfile.dumps(new, header=header))
     if refined is not None:
-        print("gait optimize: wrote %s (bench-refined: bench hip RMS %.2f -> %.2f N m on the walk "
+        print("gait optimize: wrote %s (bench-refined: bench hip RMS %.2f -> %.2f N m on the default "
               "scenario, seed %d), report %s" % (args.out, refined["reference"]["hip_rms_nm"],
-                                                  refined["best"]["hip_rms_nm"], RF.REFINE_SEED,
+                                                  refined["best"]["hip_rms_nm"], refined["seed"],
                                                   rpath))
         return 0
     print("gait optimize: wrote %s (hip RMS %.2f -> %.2f N m in the model), report %s"

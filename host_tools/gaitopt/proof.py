@@ -3,17 +3,20 @@
 For each pilot (5th to 95th percentile, PILOTS) this runs, as separate processes exactly as a
 user would:
 
-1. `python -m host_tools gait optimize --height H --mass M --out DIR/pilot.toml` (timed);
-2. `python -m hil_bench run --scenario S` twice on the dynamic plant, S = the default walking
-   scenario (hil_bench/scenarios/default.toml) with a [params] table carrying the pilot and
-   either the default gait or the optimised file's values;
+1. `python -m host_tools gait optimize --height H --mass M --bench-refine --out DIR/pilot.toml`
+   (timed; the model's optimum refined on the bench, refine.py, within the 5 min budget; with
+   --no-refine the model's optimum alone, as before);
+2. `python -m hil_bench run --scenario S` on the dynamic plant, S = the default walking
+   scenario (hil_bench/scenarios/default.toml, seed 0: not a seed the refinement ran) with a
+   [params] table carrying the pilot and the default gait, the model's optimum (when the model
+   converged) and the bench-refined set (when there is one);
 
 and reads each run's out/report.json (falls, loaded-knee unlocks, the pilot model's crutch impulse
 and torso torque RMS, steps) and its SD card image (hip torque RMS over the walking states,
 single + double stance, from the drives' torque feedback).  Writes DIR/results.json and
 DIR/table.md (docs/optimal_gaits.md quotes it).
 
-    python -m host_tools.gaitopt.proof [--out DIR] [--pilots N]
+    python -m host_tools.gaitopt.proof [--out DIR] [--pilots N] [--no-refine] [--only NAME]
 """
 import argparse
 import json
@@ -110,6 +113,17 @@ def optimised_params(path):
             if v != d[pid] or pid in (P.P_PILOT_HEIGHT_M, P.P_PILOT_MASS_KG)}
 
 
+def model_params(h, m, report):
+    """The model's optimum from a --bench-refine report (its file is the refined set)."""
+    d = P.defaults()
+    out = pilot_params(h, m)
+    for name, x in (report.get("model_parameters") or {}).items():
+        pid = P.by_name(name)
+        if P.from_value(pid, x) != d[pid]:
+            out[name] = x
+    return out
+
+
 def verdict(d, o):
     if "error" in d or "error" in o:
         return "bench error"
@@ -124,27 +138,33 @@ def verdict(d, o):
     return "all met" if not bad else "not met: " + ", ".join(bad)
 
 
+SETS = (("default", "default"), ("optimised", "model optimum"), ("refined", "bench-refined"))
+
+
 def table(rows):
     lines = ["| pilot | H m / M kg | opt. s | set | falls | knee unlocks | steps | hip RMS N m "
              "| hip peak N m | crutch BW s | torso RMS N m | min toe m | verdict |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        for k, label in (("default", "default"), ("optimised", "optimised")):
+        for k, label in SETS:
+            if k not in r:
+                continue
             b = r[k]
             if b is None or "error" in b:
                 lines.append("| %s | %.2f / %.0f | %s | %s | %s |||||||||" % (
-                    r["pilot"], r["height_m"], r["mass_kg"], r.get("optimise_s", ""), label,
-                    "not run" if b is None else "error: %s" % b["error"]))
+                    r["pilot"], r["height_m"], r["mass_kg"],
+                    ("%.0f" % r["optimise_s"]) if k != "default" else "", label,
+                    r.get("why_" + k, "not run") if b is None else "error: %s" % b["error"]))
                 continue
             ht = b["hip_torque"]
             lines.append("| %s | %.2f / %.0f | %s | %s | %d | %d | %d | %s | %s | %.2f | %.1f | %s | %s |"
                          % (r["pilot"], r["height_m"], r["mass_kg"],
-                            ("%.0f" % r["optimise_s"]) if k == "optimised" else "", label,
+                            ("%.0f" % r["optimise_s"]) if k != "default" else "", label,
                             b["falls"], b["loaded_knee_unlocks"], b["steps"],
                             "%.1f" % ht["rms_nm"] if ht["rms_nm"] is not None else "-",
                             "%.0f" % ht["peak_nm"] if ht["peak_nm"] is not None else "-",
                             b["crutch_impulse_bw_s"], b["torso_torque_rms_nm"],
-                            b["min_toe_clearance_m"], r["verdict"] if k == "optimised" else ""))
+                            b["min_toe_clearance_m"], r.get("verdict_" + k, "")))
     return "\n".join(lines) + "\n"
 
 
@@ -153,42 +173,69 @@ def main(argv=None):
                                  description="Optimised vs default gait sets on the bench.")
     ap.add_argument("--out", default="out/gait_optimize", metavar="DIR")
     ap.add_argument("--pilots", type=int, default=len(PILOTS), metavar="N")
+    ap.add_argument("--only", action="append", metavar="NAME", help="only this pilot (p05 ...)")
+    ap.add_argument("--no-refine", action="store_true",
+                    help="the model's optimum only (no bench-in-the-loop refinement)")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     rows = []
     for name, h, m in PILOTS[:args.pilots]:
+        if args.only and name not in args.only:
+            continue
         d = os.path.join(args.out, name)
         os.makedirs(d, exist_ok=True)
         toml = os.path.join(d, "optimised.toml")
+        if os.path.exists(toml):
+            os.remove(toml)
         t0 = time.perf_counter()
-        p = subprocess.run([_py(), "-m", "host_tools", "gait", "optimize", "--height", str(h),
-                            "--mass", str(m), "--out", toml, "--quiet"], cwd=ROOT,
-                           capture_output=True, text=True)
+        cmd = [_py(), "-m", "host_tools", "gait", "optimize", "--height", str(h), "--mass", str(m),
+               "--out", toml, "--quiet"] + ([] if args.no_refine else ["--bench-refine"])
+        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
         dt = time.perf_counter() - t0
         print("%s: optimize exit %d in %.1f s: %s" % (name, p.returncode, dt,
                                                       (p.stdout + p.stderr).strip()[-200:]),
               flush=True)
         with open(os.path.join(d, "optimised.report.json")) as f:
             opt_report = json.load(f)
+        model_ok = opt_report.get("model_converged", opt_report["converged"])
         row = {"pilot": name, "height_m": h, "mass_kg": m, "optimise_s": round(dt, 1),
                "optimise_exit": p.returncode, "model": {"start": opt_report["start"],
                                                         "optimised": opt_report["optimised"],
-                                                        "solver": opt_report["solver"]}}
+                                                        "solver": opt_report["solver"],
+                                                        "converged": model_ok}}
+        if "bench_refinement" in opt_report:
+            br = dict(opt_report["bench_refinement"])
+            br.pop("history", None)
+            row["bench_refinement"] = br
         row["default"] = bench(pilot_params(h, m), os.path.join(d, "bench_default"),
                                "the default gait (%s)" % name)
         print("  default:   %s" % json.dumps({k: row["default"].get(k) for k in
                                                ("falls", "loaded_knee_unlocks", "steps")}),
               flush=True)
-        if p.returncode == 0:
-            row["optimised"] = bench(optimised_params(toml), os.path.join(d, "bench_optimised"),
-                                     "the optimised gait (%s)" % name)
-            print("  optimised: %s" % json.dumps({k: row["optimised"].get(k) for k in
-                                                   ("falls", "loaded_knee_unlocks", "steps")}),
-                  flush=True)
-            row["verdict"] = verdict(row["default"], row["optimised"])
+        if args.no_refine:
+            mset = optimised_params(toml) if p.returncode == 0 else None
         else:
-            row["optimised"] = None
-            row["verdict"] = "optimiser did not converge"
+            mset = model_params(h, m, opt_report) if model_ok else None
+        row["optimised"] = None
+        row["why_optimised"] = "not run (the model did not converge)"
+        if mset is not None:
+            row["optimised"] = bench(mset, os.path.join(d, "bench_optimised"),
+                                     "the model's optimum (%s)" % name)
+            row["verdict_optimised"] = verdict(row["default"], row["optimised"])
+            print("  model optimum: %s" % json.dumps({k: row["optimised"].get(k) for k in
+                                                       ("falls", "loaded_knee_unlocks", "steps")}),
+                  flush=True)
+        if not args.no_refine:
+            row["refined"] = None
+            br = opt_report.get("bench_refinement", {})
+            row["why_refined"] = "not run (%s)" % br.get("stopped", "no refinement")
+            if p.returncode == 0:
+                row["refined"] = bench(optimised_params(toml), os.path.join(d, "bench_refined"),
+                                       "the bench-refined gait (%s)" % name)
+                row["verdict_refined"] = verdict(row["default"], row["refined"])
+                print("  refined:   %s" % json.dumps({k: row["refined"].get(k) for k in
+                                                       ("falls", "loaded_knee_unlocks", "steps")}),
+                      flush=True)
         rows.append(row)
         with open(os.path.join(args.out, "results.json"), "w") as f:
             json.dump(rows, f, indent=1)

@@ -7,8 +7,9 @@ firmware tracks the hip splines with a PD loop through the knee clutches' timing
 (docs/optimal_gaits.md §3 "The model's pilot is not the bench's", §4).  So the model's optimum is
 taken as the start of a short derivative-free search whose every evaluation is a bench run:
 
-* the run: the walk scenario (hil_bench/scenarios/walk.toml: stand up, first step, 8 steps,
-  stop, feet together, 2 s standing) on the dynamic plant, in this process, with the candidate
+* the run: refine_walk.toml (the default scenario without its seated abort and with 8 steps:
+  stand up, first step, 8 steps, stop, feet together, 3 s standing, sit down) on the dynamic
+  plant, in this process, with the candidate
   set and a bench noise seed (REFINE_SEED) that is *not* the proof's (the proof plays the default
   scenario, seed 0: the refined set is then judged on a run it was not fitted to);
 * the measure: hip torque RMS over single + double stance from the drives' feedback in the SD
@@ -38,13 +39,23 @@ from scipy.optimize import minimize
 from firmware import params as P
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-WALK_SCENARIO = os.path.join(ROOT, "hil_bench", "scenarios", "walk.toml")
-REFINE_SEED = 1                  # the proof runs seed 0 (hil_bench/scenarios/default.toml)
+WALK_SCENARIO = os.path.join(ROOT, "hil_bench", "scenarios", "default.toml")
+# bench noise seeds for the refinement; the proof runs seed 0.  The first one on which the
+# default set completes the scenario cleanly is used (the default walk's final sit-down falls on
+# some seeds: docs/optimal_gaits.md §4)
+REFINE_SEEDS = (1, 2)
+REFINE_SEED = REFINE_SEEDS[0]
+# three of the model's five decision variables (cycle.DECISION): ~10 bench runs fit the budget
 REFINE_DECISION = (P.P_MAX_HIP_FLEXION_DEG, P.P_TIME_TO_MAX_FLEXION_PCT, P.P_TORSO_ANGLE_DEG)
-# first COBYLA step, in table units: 3 deg of peak flexion, 4 % of swing, 2 deg of torso
-REFINE_STEP = {P.P_MAX_HIP_FLEXION_DEG: 3.0, P.P_TIME_TO_MAX_FLEXION_PCT: 4.0,
-               P.P_TORSO_ANGLE_DEG: 2.0}
+# COBYLA's first step per variable, in table units (one unit of the search variable).  COBYLA
+# probes each variable first in the + direction of its search variable; the signs make those
+# first probes the directions the bench measured to pay (docs/optimal_gaits.md §4): less peak
+# flexion (less hip torque, less clearance), an earlier peak (more clearance), more torso lean
+# (the bench's trunk sits behind torso_angle; leaning the plan forward lowers the hip torque)
+REFINE_STEP = {P.P_MAX_HIP_FLEXION_DEG: -3.0, P.P_TIME_TO_MAX_FLEXION_PCT: -4.0,
+               P.P_TORSO_ANGLE_DEG: 3.0}
 BUDGET_S = 300.0                 # issue 15: one pilot in <= 5 min on this machine
+HIP_CONTINUOUS_NM = 41.9         # the drive's continuous rating (cycle.HIP_CONTINUOUS_NM)
 
 
 class BudgetSpent(Exception):
@@ -83,20 +94,27 @@ def margins(run, ref):
               and (run["expected_final"] is None or run["final_state"] == run["expected_final"])
               and run["hip_rms_nm"] is not None)
     toe, toe_ref = run["min_toe_clearance_m"], ref["min_toe_clearance_m"]
+    hip = run["hip_rms_nm"]
     return {
         "walks": 1.0 if walked else -1.0,
+        "hip_continuous_nm": (HIP_CONTINUOUS_NM - hip) if hip is not None else -1.0,
         "crutch_impulse_bw_s": ref["crutch_impulse_bw_s"] - run["crutch_impulse_bw_s"],
         "torso_torque_rms_nm": ref["torso_torque_rms_nm"] - run["torso_torque_rms_nm"],
         "toe_clearance_m": (toe - toe_ref) if toe is not None and toe_ref is not None else -1.0,
     }
 
 
-SCALE = {"walks": 1.0, "crutch_impulse_bw_s": 1.0, "torso_torque_rms_nm": 1.0,
+SCALE = {"walks": 1.0, "hip_continuous_nm": 0.1, "crutch_impulse_bw_s": 1.0, "torso_torque_rms_nm": 1.0,
          "toe_clearance_m": 1000.0}
 
 
 def meets(run, ref):
     return min(margins(run, ref).values()) >= 0.0
+
+
+def walks(run):
+    """The reference itself walked the scenario (otherwise there is nothing to compare with)."""
+    return margins(run, run)["walks"] > 0.0
 
 
 def better(run, ref):
@@ -105,29 +123,33 @@ def better(run, ref):
 
 
 class Refinement:
-    """COBYLA over REFINE_DECISION with bench runs as evaluations.  `evaluate` is injectable
-    (tests use a stand-in; the default is bench_walk)."""
+    """COBYLA over REFINE_DECISION with bench runs as evaluations.  `evaluate(values, seed)` is
+    injectable (tests use a stand-in; the default is bench_walk)."""
 
     def __init__(self, reference_values, start_values, budget_s=BUDGET_S, evaluate=None,
-                 seed=REFINE_SEED, progress=None):
+                 seeds=REFINE_SEEDS, progress=None):
         self.ref_values = list(reference_values)
         self.start = list(start_values)
+        self.base = list(reference_values)
         self.budget_s = float(budget_s)
-        self.seed = seed
-        self.evaluate = evaluate or (lambda v: bench_walk(v, seed=seed))
+        self.seeds = tuple(seeds)
+        self.seed = self.seeds[0]
+        self.evaluate = evaluate or (lambda v, seed: bench_walk(v, seed=seed))
         self.progress = progress or (lambda m: None)
         self.rows = {p: next(r for r in P.TABLE if r[0] == p) for p in REFINE_DECISION}
         self.lo = np.array([self.rows[p][4] for p in REFINE_DECISION], dtype=float)
         self.hi = np.array([self.rows[p][5] for p in REFINE_DECISION], dtype=float)
         self.cache = {}
         self.history = []
+        self.ref = None
 
-    # the search variable: each parameter in units of its REFINE_STEP (COBYLA's rhobeg = 1)
+    # the search variable: each parameter in units of its REFINE_STEP (COBYLA's rhobeg = 1);
+    # the other parameters are the start's (self.base)
     def _unit(self, p):
         return REFINE_STEP[p] * self.rows[p][3]       # stored ints per step
 
     def to_values(self, u):
-        v = list(self.start)
+        v = list(self.base)
         for p, lo, hi, ui in zip(REFINE_DECISION, self.lo, self.hi, u):
             v[p] = int(round(min(max(float(ui) * self._unit(p), lo), hi)))
         return v
@@ -136,40 +158,66 @@ class Refinement:
         return np.array([values[p] / self._unit(p) for p in REFINE_DECISION], dtype=float)
 
     def _run(self, values, t0, label):
-        key = tuple(values)
+        key = (tuple(values), self.seed)
         if key in self.cache:
             return self.cache[key]
         last = max((h["run"]["wall_s"] for h in self.history), default=0.0)
         if self.history and time.perf_counter() - t0 + last > self.budget_s:
             raise BudgetSpent()
-        r = self.evaluate(list(values))
+        r = self.evaluate(list(values), self.seed)
         self.cache[key] = r
-        self.history.append({"label": label, "values": {P.TABLE[p][1]: P.to_value(p, values[p])
-                                                        for p in REFINE_DECISION}, "run": r})
-        if label != "reference (default set)":
+        self.history.append({"label": label, "seed": self.seed,
+                             "values": {P.TABLE[p][1]: P.to_value(p, values[p])
+                                        for p in range(len(values)) if values[p] != self.ref_values[p]},
+                             "run": r})
+        if self.ref is not None:
             m = margins(r, self.ref)
             self.progress("  bench %2d: %s -> hip RMS %s N m, %s (%.0f s)" % (
-                len(self.history) - 1,
+                len(self.history),
                 {P.TABLE[p][1]: round(P.to_value(p, values[p]), 2) for p in REFINE_DECISION},
                 _f(r["hip_rms_nm"]), "meets" if meets(r, self.ref) else "misses " + ", ".join(
                     k for k, x in m.items() if x < 0), r["wall_s"]))
         return r
 
+    def _result(self, t0, stopped, start_label):
+        best = None
+        for (key, seed), r in self.cache.items():
+            if self.ref is None or seed != self.seed or list(key) == self.ref_values:
+                continue
+            if better(r, self.ref) and (best is None or r["hip_rms_nm"] < best[1]["hip_rms_nm"]):
+                best = (list(key), r)
+        return {"reference": self.ref, "seed": self.seed, "best_values": best[0] if best else None,
+                "best": best[1] if best else None, "start": start_label, "stopped": stopped,
+                "bench_runs": len(self.history), "seconds": round(time.perf_counter() - t0, 1),
+                "history": self.history}
+
     def solve(self, t_start=None):
-        """Run the reference, then COBYLA from the start until it ends or the budget (counted
-        from t_start, default now) would be overrun by one more run of the last run's length."""
+        """The reference on the first seed where the default set completes the scenario, then
+        COBYLA from the start until it ends or the budget (counted from t_start, default now)
+        would be overrun by one more run of the last run's length."""
         t0 = time.perf_counter() if t_start is None else t_start
-        self.ref = None
-        ref = self._run(self.ref_values, t0, "reference (default set)")
+        ref = None
+        try:
+            for seed in self.seeds:
+                self.seed = seed
+                ref = self._run(self.ref_values, t0, "reference (default set)")
+                self.progress("  bench reference (default set, seed %d): hip RMS %s N m, toe %s m,"
+                              " crutch %s, torso %s, %s (%.0f s)" % (
+                                  seed, _f(ref["hip_rms_nm"]), ref["min_toe_clearance_m"],
+                                  ref["crutch_impulse_bw_s"], ref["torso_torque_rms_nm"],
+                                  "completes" if walks(ref) else "does not complete the scenario",
+                                  ref["wall_s"]))
+                if walks(ref):
+                    break
+        except BudgetSpent:
+            pass
+        if ref is None or not walks(ref):
+            return self._result(t0, "the default set does not complete the scenario on the bench "
+                                "(seeds %s)" % ", ".join(str(s) for s in self.seeds), None)
         self.ref = ref
-        self.progress("  bench reference (default set): hip RMS %s N m, toe %s m, crutch %s, "
-                      "torso %s (%.0f s)" % (_f(ref["hip_rms_nm"]), ref["min_toe_clearance_m"],
-                                             ref["crutch_impulse_bw_s"],
-                                             ref["torso_torque_rms_nm"], ref["wall_s"]))
 
         def at(u):
-            v = self.to_values(u)
-            return self._run(v, t0, "start (model optimum)" if v == self.start else "cobyla")
+            return self._run(self.to_values(u), t0, "cobyla")
 
         def cost(u):
             r = at(u)
@@ -178,28 +226,27 @@ class Refinement:
 
         def cons(u):
             m = margins(at(u), ref)
-            return np.array([m[k] * s for k, s in SCALE.items()])
+            return np.array([m[k] * w for k, w in SCALE.items()])
 
-        u0 = self.to_u(self.start)
-        bounds = [(lo / self._unit(p), hi / self._unit(p))
+        bounds = [tuple(sorted((lo / self._unit(p), hi / self._unit(p))))
                   for p, lo, hi in zip(REFINE_DECISION, self.lo, self.hi)]
-        stopped = "COBYLA ended"
+        stopped, start_label = "COBYLA ended", None
         try:
-            minimize(cost, u0, method="COBYLA", bounds=bounds,
+            # COBYLA starts at the model's optimum, unless the bench prefers the default set:
+            # the model's optimum misses a bench constraint, or meets them at a higher hip RMS
+            st = (self._run(self.start, t0, "model optimum") if self.start != self.ref_values
+                  else ref)
+            if better(st, ref):
+                self.base, start_label = list(self.start), "model optimum"
+            else:
+                self.base, start_label = list(self.ref_values), "default set (the bench prefers it)"
+            self.progress("  search starts at the %s" % start_label)
+            minimize(cost, self.to_u(self.base), method="COBYLA", bounds=bounds,
                      constraints=[{"type": "ineq", "fun": cons}],
                      options={"maxiter": 60, "rhobeg": 1.0, "tol": 0.05})
         except BudgetSpent:
             stopped = "budget spent"
-        best = None
-        for key, r in self.cache.items():
-            if list(key) == self.ref_values:
-                continue
-            if better(r, ref) and (best is None or r["hip_rms_nm"] < best[1]["hip_rms_nm"]):
-                best = (list(key), r)
-        return {"reference": ref, "best_values": best[0] if best else None,
-                "best": best[1] if best else None, "stopped": stopped,
-                "bench_runs": len(self.history), "seconds": round(time.perf_counter() - t0, 1),
-                "history": self.history}
+        return self._result(t0, stopped, start_label)
 
 
 def _f(x):

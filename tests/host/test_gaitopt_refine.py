@@ -39,15 +39,16 @@ def test_margins_judge_each_bench_criterion_against_the_reference():
 
 def _bowl(target_flex, target_torso, toe_floor_flex):
     """A stand-in bench: hip RMS a bowl in (flexion, torso) with its minimum at the target;
-    toe clearance falls with lower flexion and misses the reference's below toe_floor_flex."""
+    toe clearance falls with lower flexion and misses the reference's below toe_floor_flex
+    (None: the same clearance everywhere)."""
     calls = []
 
-    def evaluate(v):
+    def evaluate(v, seed=1):
         calls.append(list(v))
         f = P.to_value(P.P_MAX_HIP_FLEXION_DEG, v[P.P_MAX_HIP_FLEXION_DEG])
         t = P.to_value(P.P_TORSO_ANGLE_DEG, v[P.P_TORSO_ANGLE_DEG])
         hip = 30.0 + 0.05 * (f - target_flex) ** 2 + 0.2 * (t - target_torso) ** 2
-        toe = 0.012 + 0.001 * (f - toe_floor_flex)
+        toe = 0.012 if toe_floor_flex is None else 0.012 + 0.001 * (f - toe_floor_flex)
         return _run(hip, toe=toe)
     return evaluate, calls
 
@@ -73,14 +74,13 @@ def test_search_improves_on_the_start_and_respects_the_constraint():
     # every evaluated set is a valid device set, inside Table 4.2, and only the decision moved
     for v in calls:
         assert P.validate(v) == []
-        assert all(v[i] == ref_values[i] or i in RF.REFINE_DECISION
-                   or i == P.P_MAX_HIP_FLEXION_DEG for i in range(len(v)))
+        assert all(v[i] == ref_values[i] or i in RF.REFINE_DECISION for i in range(len(v)))
     assert len({tuple(v) for v in calls}) == len(calls)   # no set run twice
 
 
 def test_no_better_set_returns_none():
     # the reference is the bowl's minimum: nothing can beat it
-    evaluate, _ = _bowl(35.0, 6.0, 0.0)
+    evaluate, _ = _bowl(35.0, 6.0, None)
     start = P.defaults()
     start[P.P_TORSO_ANGLE_DEG] = P.from_value(P.P_TORSO_ANGLE_DEG, 4.0)
     r = RF.Refinement(P.defaults(), start, budget_s=1e9, evaluate=evaluate).solve()
@@ -90,9 +90,9 @@ def test_no_better_set_returns_none():
 def test_budget_stops_the_search(monkeypatch):
     clock = [0.0]
     monkeypatch.setattr(RF.time, "perf_counter", lambda: clock[0])
-    evaluate0, calls = _bowl(40.0, 10.0, 0.0)   # COBYLA's first steps (+) go downhill
+    evaluate0, calls = _bowl(25.0, 10.0, None)   # COBYLA's first probe goes downhill
 
-    def evaluate(v):
+    def evaluate(v, seed):
         clock[0] += 30.0                    # each bench run takes 30 s
         r = evaluate0(v)
         r["wall_s"] = 30.0
@@ -103,3 +103,34 @@ def test_budget_stops_the_search(monkeypatch):
     assert r["stopped"] == "budget spent"
     assert len(calls) == 3 and clock[0] <= 100.0
     assert r["best"] is not None                  # the bowl's slope found a better set already
+
+
+def test_the_start_is_the_model_optimum_only_when_the_bench_prefers_it():
+    evaluate, calls = _bowl(25.0, 2.0, None)     # no toe constraint: lower flexion is better
+    start = P.defaults()
+    start[P.P_MAX_HIP_FLEXION_DEG] = P.from_value(P.P_MAX_HIP_FLEXION_DEG, 30.0)
+    start[P.P_FRONT_ANKLE_FLEXION_DEG] = P.from_value(P.P_FRONT_ANKLE_FLEXION_DEG, 9.0)
+    r = RF.Refinement(P.defaults(), start, budget_s=1e9, evaluate=evaluate).solve()
+    assert r["start"] == "model optimum"
+    # the parameters outside the search keep the start's values
+    assert all(v[P.P_FRONT_ANKLE_FLEXION_DEG] == start[P.P_FRONT_ANKLE_FLEXION_DEG]
+               for v in calls[2:])
+    evaluate, calls = _bowl(40.0, 2.0, None)     # now the model's lower flexion is worse
+    r = RF.Refinement(P.defaults(), start, budget_s=1e9, evaluate=evaluate).solve()
+    assert r["start"].startswith("default set")
+    assert all(v[P.P_FRONT_ANKLE_FLEXION_DEG] == P.defaults()[P.P_FRONT_ANKLE_FLEXION_DEG]
+               for v in calls[2:])
+
+
+def test_a_reference_that_does_not_complete_moves_to_the_next_seed():
+    seen = []
+
+    def evaluate(v, seed):
+        seen.append(seed)
+        return _run(30.0, falls=1 if seed == 1 else 0)
+    r = RF.Refinement(P.defaults(), P.defaults(), budget_s=1e9, evaluate=evaluate,
+                      seeds=(1, 2)).solve()
+    assert seen[:2] == [1, 2] and r["seed"] == 2 and r["reference"]["falls"] == 0
+    r = RF.Refinement(P.defaults(), P.defaults(), budget_s=1e9,
+                      evaluate=lambda v, seed: _run(30.0, falls=1), seeds=(1, 2)).solve()
+    assert r["best"] is None and "does not complete" in r["stopped"]
