@@ -50,11 +50,14 @@ def _py():
     return sys.executable
 
 
-def scenario_text(params):
-    """The default walking scenario with a [params] table (name -> value in table units)."""
+def scenario_text(params, seed=None):
+    """The default walking scenario with a [params] table (name -> value in table units) and,
+    if given, another bench noise seed (the scenario's is 0)."""
     with open(DEFAULT_SCENARIO, "rb") as f:
         doc = tomllib.load(f)
     import tomli_w
+    if seed is not None:
+        doc["seed"] = int(seed)
     doc["params"] = dict(params)
     doc["name"] = "default walking with %s" % params.get("note", "a parameter set")
     doc["params"].pop("note", None)
@@ -74,11 +77,11 @@ def hip_torque(sd_path):
             "walking_s": float(walk.sum()) / 1000.0}
 
 
-def bench(params, out_dir, label):
+def bench(params, out_dir, label, seed=None):
     os.makedirs(out_dir, exist_ok=True)
     sc = os.path.join(out_dir, "scenario.toml")
     with open(sc, "w", encoding="utf-8") as f:
-        f.write(scenario_text(dict(params, note=label)))
+        f.write(scenario_text(dict(params, note=label), seed=seed))
     t0 = time.perf_counter()
     p = subprocess.run([_py(), "-m", "hil_bench", "run", "--scenario", sc, "--out", out_dir,
                         "--quiet", "--no-can-log"], cwd=ROOT, capture_output=True, text=True)
@@ -168,6 +171,86 @@ def table(rows):
     return "\n".join(lines) + "\n"
 
 
+def seeds_table(rows):
+    """Default vs bench-refined on the other seeds: the seed-to-seed spread of the verdict."""
+    lines = ["| pilot | seed | set | falls | knee unlocks | steps | hip RMS N m | crutch BW s "
+             "| torso RMS N m | min toe m | verdict |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        runs = [(0, {"default": r["default"], "refined": r.get("refined"),
+                     "verdict": r.get("verdict_refined", "")})]
+        runs += sorted((int(k), v) for k, v in r.get("seeds", {}).items())
+        if len(runs) < 2:
+            continue
+        for sd, v in runs:
+            for k in ("default", "refined"):
+                b = v[k]
+                if not b or "error" in b:
+                    continue
+                ht = b["hip_torque"]["rms_nm"]
+                lines.append("| %s | %d | %s | %d | %d | %d | %s | %.2f | %.1f | %s | %s |" % (
+                    r["pilot"], sd, k, b["falls"], b["loaded_knee_unlocks"], b["steps"],
+                    "%.1f" % ht if ht is not None else "-", b["crutch_impulse_bw_s"],
+                    b["torso_torque_rms_nm"], b["min_toe_clearance_m"],
+                    v["verdict"] if k == "refined" else ""))
+    return "\n".join(lines) + "\n"
+
+
+def run_pilot(args, name, h, m, d, toml):
+    """gait optimize (with --bench-refine unless --no-refine) and the seed-0 bench runs."""
+    if os.path.exists(toml):
+        os.remove(toml)
+    t0 = time.perf_counter()
+    cmd = [_py(), "-m", "host_tools", "gait", "optimize", "--height", str(h), "--mass", str(m),
+           "--out", toml, "--quiet"] + ([] if args.no_refine else ["--bench-refine"])
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    print("%s: optimize exit %d in %.1f s: %s" % (name, p.returncode, dt,
+                                                  (p.stdout + p.stderr).strip()[-200:]),
+          flush=True)
+    with open(os.path.join(d, "optimised.report.json")) as f:
+        opt_report = json.load(f)
+    model_ok = opt_report.get("model_converged", opt_report["converged"])
+    row = {"pilot": name, "height_m": h, "mass_kg": m, "optimise_s": round(dt, 1),
+           "optimise_exit": p.returncode, "model": {"start": opt_report["start"],
+                                                    "optimised": opt_report["optimised"],
+                                                    "solver": opt_report["solver"],
+                                                    "converged": model_ok}}
+    if "bench_refinement" in opt_report:
+        br = dict(opt_report["bench_refinement"])
+        br.pop("history", None)
+        row["bench_refinement"] = br
+    row["default"] = bench(pilot_params(h, m), os.path.join(d, "bench_default"),
+                           "the default gait (%s)" % name)
+    print("  default:   %s" % json.dumps({k: row["default"].get(k) for k in
+                                           ("falls", "loaded_knee_unlocks", "steps")}),
+          flush=True)
+    if args.no_refine:
+        mset = optimised_params(toml) if p.returncode == 0 else None
+    else:
+        mset = model_params(h, m, opt_report) if model_ok else None
+    row["optimised"] = None
+    row["why_optimised"] = "not run (the model did not converge)"
+    if mset is not None:
+        row["optimised"] = bench(mset, os.path.join(d, "bench_optimised"),
+                                 "the model's optimum (%s)" % name)
+        row["verdict_optimised"] = verdict(row["default"], row["optimised"])
+        print("  model optimum: %s" % json.dumps({k: row["optimised"].get(k) for k in
+                                                   ("falls", "loaded_knee_unlocks", "steps")}),
+              flush=True)
+    if not args.no_refine:
+        row["refined"] = None
+        br = opt_report.get("bench_refinement", {})
+        row["why_refined"] = "not run (%s)" % br.get("stopped", "no refinement")
+        if p.returncode == 0:
+            row["refined"] = bench(optimised_params(toml), os.path.join(d, "bench_refined"),
+                                   "the bench-refined gait (%s)" % name)
+            row["verdict_refined"] = verdict(row["default"], row["refined"])
+            print("  refined:   %s" % json.dumps({k: row["refined"].get(k) for k in
+                                                   ("falls", "loaded_knee_unlocks", "steps")}),
+                  flush=True)
+    return row
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m host_tools.gaitopt.proof",
                                  description="Optimised vs default gait sets on the bench.")
@@ -176,67 +259,47 @@ def main(argv=None):
     ap.add_argument("--only", action="append", metavar="NAME", help="only this pilot (p05 ...)")
     ap.add_argument("--no-refine", action="store_true",
                     help="the model's optimum only (no bench-in-the-loop refinement)")
+    ap.add_argument("--seeds", metavar="S,S", default="",
+                    help="also run the default and the bench-refined set on these bench seeds "
+                    "(the seed-to-seed spread; DIR/seeds.md)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="take the pilots' rows from an earlier DIR/results.json (no new "
+                    "optimisation or seed-0 runs): with --seeds, add the other seeds only")
     args = ap.parse_args(argv)
+    extra = [int(x) for x in args.seeds.split(",") if x.strip()]
+    earlier = {}
+    if args.reuse:
+        with open(os.path.join(args.out, "results.json")) as f:
+            earlier = {r["pilot"]: r for r in json.load(f)}
     os.makedirs(args.out, exist_ok=True)
     rows = []
     for name, h, m in PILOTS[:args.pilots]:
         if args.only and name not in args.only:
+            if name in earlier:
+                rows.append(earlier[name])
             continue
         d = os.path.join(args.out, name)
         os.makedirs(d, exist_ok=True)
         toml = os.path.join(d, "optimised.toml")
-        if os.path.exists(toml):
-            os.remove(toml)
-        t0 = time.perf_counter()
-        cmd = [_py(), "-m", "host_tools", "gait", "optimize", "--height", str(h), "--mass", str(m),
-               "--out", toml, "--quiet"] + ([] if args.no_refine else ["--bench-refine"])
-        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-        dt = time.perf_counter() - t0
-        print("%s: optimize exit %d in %.1f s: %s" % (name, p.returncode, dt,
-                                                      (p.stdout + p.stderr).strip()[-200:]),
-              flush=True)
-        with open(os.path.join(d, "optimised.report.json")) as f:
-            opt_report = json.load(f)
-        model_ok = opt_report.get("model_converged", opt_report["converged"])
-        row = {"pilot": name, "height_m": h, "mass_kg": m, "optimise_s": round(dt, 1),
-               "optimise_exit": p.returncode, "model": {"start": opt_report["start"],
-                                                        "optimised": opt_report["optimised"],
-                                                        "solver": opt_report["solver"],
-                                                        "converged": model_ok}}
-        if "bench_refinement" in opt_report:
-            br = dict(opt_report["bench_refinement"])
-            br.pop("history", None)
-            row["bench_refinement"] = br
-        row["default"] = bench(pilot_params(h, m), os.path.join(d, "bench_default"),
-                               "the default gait (%s)" % name)
-        print("  default:   %s" % json.dumps({k: row["default"].get(k) for k in
-                                               ("falls", "loaded_knee_unlocks", "steps")}),
-              flush=True)
-        if args.no_refine:
-            mset = optimised_params(toml) if p.returncode == 0 else None
+        if name in earlier:
+            row = earlier[name]
         else:
-            mset = model_params(h, m, opt_report) if model_ok else None
-        row["optimised"] = None
-        row["why_optimised"] = "not run (the model did not converge)"
-        if mset is not None:
-            row["optimised"] = bench(mset, os.path.join(d, "bench_optimised"),
-                                     "the model's optimum (%s)" % name)
-            row["verdict_optimised"] = verdict(row["default"], row["optimised"])
-            print("  model optimum: %s" % json.dumps({k: row["optimised"].get(k) for k in
-                                                       ("falls", "loaded_knee_unlocks", "steps")}),
-                  flush=True)
-        if not args.no_refine:
-            row["refined"] = None
-            br = opt_report.get("bench_refinement", {})
-            row["why_refined"] = "not run (%s)" % br.get("stopped", "no refinement")
-            if p.returncode == 0:
-                row["refined"] = bench(optimised_params(toml), os.path.join(d, "bench_refined"),
-                                       "the bench-refined gait (%s)" % name)
-                row["verdict_refined"] = verdict(row["default"], row["refined"])
-                print("  refined:   %s" % json.dumps({k: row["refined"].get(k) for k in
-                                                       ("falls", "loaded_knee_unlocks", "steps")}),
-                      flush=True)
+            row = run_pilot(args, name, h, m, d, toml)
+        if extra and row.get("refined") and "error" not in row["refined"]:
+            row["seeds"] = {}
+            for sd in extra:
+                row["seeds"][sd] = {
+                    k: bench(pilot_params(h, m) if k == "default" else optimised_params(toml),
+                             os.path.join(d, "bench_%s_seed%d" % (k, sd)),
+                             "the %s gait (%s, seed %d)" % (k, name, sd), seed=sd)
+                    for k in ("default", "refined")}
+                row["seeds"][sd]["verdict"] = verdict(row["seeds"][sd]["default"],
+                                                      row["seeds"][sd]["refined"])
+                print("  seed %d: %s" % (sd, row["seeds"][sd]["verdict"]), flush=True)
         rows.append(row)
+        if extra:
+            with open(os.path.join(args.out, "seeds.md"), "w") as f:
+                f.write(seeds_table(rows))
         with open(os.path.join(args.out, "results.json"), "w") as f:
             json.dump(rows, f, indent=1)
         with open(os.path.join(args.out, "table.md"), "w") as f:

@@ -134,3 +134,22 @@ def test_a_reference_that_does_not_complete_moves_to_the_next_seed():
     r = RF.Refinement(P.defaults(), P.defaults(), budget_s=1e9,
                       evaluate=lambda v, seed: _run(30.0, falls=1), seeds=(1, 2)).solve()
     assert r["best"] is None and "does not complete" in r["stopped"]
+
+
+def test_proof_scenario_and_model_set():
+    """The proof's bench scenario is the default one (seed 0 unless asked) with the pilot's
+    [params]; the model's optimum row carries only what differs from the table's defaults."""
+    import tomllib
+
+    from host_tools.gaitopt import proof as PF
+
+    doc = tomllib.loads(PF.scenario_text({"pilot_height_m": 1.7, "note": "x"}))
+    with open(PF.DEFAULT_SCENARIO, "rb") as f:
+        ref = tomllib.load(f)
+    assert doc["step"] == ref["step"] and doc.get("seed", 0) == ref.get("seed", 0) == 0
+    assert doc["params"] == {"pilot_height_m": 1.7}
+    assert tomllib.loads(PF.scenario_text({}, seed=2))["seed"] == 2
+    rep = {"model_parameters": {"max_hip_flexion_deg": 30.2, "torso_angle_deg": 6.0}}
+    assert PF.model_params(1.7, 78.0, rep) == {"pilot_height_m": 1.7, "pilot_mass_kg": 78.0,
+                                              "max_hip_flexion_deg": 30.2}
+    assert PF.model_params(1.7, 78.0, {"model_parameters": None}) == PF.pilot_params(1.7, 78.0)
