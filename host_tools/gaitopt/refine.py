@@ -7,23 +7,27 @@ firmware tracks the hip splines with a PD loop through the knee clutches' timing
 (docs/optimal_gaits.md §3 "The model's pilot is not the bench's", §4).  So the model's optimum is
 taken as the start of a short derivative-free search whose every evaluation is a bench run:
 
-* the run: refine_walk.toml (the default scenario without its seated abort and with 8 steps:
-  stand up, first step, 8 steps, stop, feet together, 3 s standing, sit down) on the dynamic
-  plant, in this process, with the candidate
-  set and a bench noise seed (REFINE_SEED) that is *not* the proof's (the proof plays the default
-  scenario, seed 0: the refined set is then judged on a run it was not fitted to);
+* the run: the default walking scenario (hil_bench/scenarios/default.toml: stand up, 12 steps,
+  feet together, sit down; ~27 s of wall time) on the dynamic plant, in this process, with the
+  candidate set and a bench noise seed (REFINE_SEEDS: 1, or 2 if the default set does not
+  complete the scenario on 1) that is *not* the proof's (seed 0: the refined set is then judged
+  on a run it was not fitted to).  The sit-down is part of it: a first version fitted to the
+  walk alone (hil_bench/scenarios/walk.toml) gave a set that fell in the proof's sit-down;
 * the measure: hip torque RMS over single + double stance from the drives' feedback in the SD
   log (the proof's own figure, proof.hip_torque);
 * the bench constraints, against the default set on the same scenario and seed (one reference
-  run): no fall, no loaded-knee unlock, every step of the scenario made, ended standing, the pilot
-  model's crutch impulse and torso torque RMS no higher, and the minimum mid-swing toe clearance
+  run): no fall, no loaded-knee unlock, every step of the scenario made, seated at the end, the
+  pilot model's crutch impulse and torso torque RMS EFFORT_MARGIN (0.5 %) below the reference's
+  (the seed-to-seed spread), hip RMS within 41.9 N m, and the minimum mid-swing toe clearance
   no lower (the default walk does not clear the model's 2 cm on the bench either, so the
   refinement may not trade clearance for torque);
 * the search: COBYLA (scipy.optimize) over max_hip_flexion_deg, time_to_max_flexion_pct and
-  torso_angle_deg, normalised to their Table 4.2 ranges, started at the model's optimum with a
-  first step of REFINE_STEP; a wall-time budget (default: what is left of 5 min per pilot, the
-  issue's budget) stops it, and the best evaluated set that meets every bench constraint and
-  beats the reference's hip RMS is returned, or none.
+  torso_angle_deg, each in units of its REFINE_STEP (signed: the first probes go where the bench
+  measurements of docs/optimal_gaits.md §3 say it pays), started at the model's optimum if the
+  bench prefers it to the default set, else at the default set; a wall-time budget (BUDGET_S for
+  the whole `gait optimize` command, the issue's 5 min per pilot) stops it, and the best
+  evaluated set that meets every bench constraint and beats the reference's hip RMS is
+  returned, or none.
 
 The bench runs are deterministic for a given set and seed (docs/optimal_gaits.md §4), so the
 search sees no noise; it does see a staircase (stored ints, the clutch timing).
@@ -56,6 +60,12 @@ REFINE_STEP = {P.P_MAX_HIP_FLEXION_DEG: -3.0, P.P_TIME_TO_MAX_FLEXION_PCT: -4.0,
                P.P_TORSO_ANGLE_DEG: 3.0}
 BUDGET_S = 300.0                 # issue 15: one pilot in <= 5 min on this machine
 HIP_CONTINUOUS_NM = 41.9         # the drive's continuous rating (cycle.HIP_CONTINUOUS_NM)
+# The search asks the pilot's crutch impulse and torso torque RMS to be this fraction *below* the
+# reference's, not just no higher: the proof judges on other seeds, and the default set's crutch
+# impulse alone varies by up to 0.7 % between bench seeds 0-3 (p05, p25; docs/optimal_gaits.md
+# §4).  A first proof without it: the p25 set met "crutch no higher" on its seed and missed it,
+# by 0.1-1.1 %, on 3 of 4 others.
+EFFORT_MARGIN = 0.005
 
 
 class BudgetSpent(Exception):
@@ -98,8 +108,10 @@ def margins(run, ref):
     return {
         "walks": 1.0 if walked else -1.0,
         "hip_continuous_nm": (HIP_CONTINUOUS_NM - hip) if hip is not None else -1.0,
-        "crutch_impulse_bw_s": ref["crutch_impulse_bw_s"] - run["crutch_impulse_bw_s"],
-        "torso_torque_rms_nm": ref["torso_torque_rms_nm"] - run["torso_torque_rms_nm"],
+        "crutch_impulse_bw_s": ((1.0 - EFFORT_MARGIN) * ref["crutch_impulse_bw_s"]
+                                - run["crutch_impulse_bw_s"]),
+        "torso_torque_rms_nm": ((1.0 - EFFORT_MARGIN) * ref["torso_torque_rms_nm"]
+                                - run["torso_torque_rms_nm"]),
         "toe_clearance_m": (toe - toe_ref) if toe is not None and toe_ref is not None else -1.0,
     }
 

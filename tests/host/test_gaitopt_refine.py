@@ -22,19 +22,26 @@ def _run(hip, falls=0, unlocks=0, steps=8, toe=0.012, crutch=5.0, torso=20.0, fi
 
 def test_margins_judge_each_bench_criterion_against_the_reference():
     ref = _run(40.0)
-    assert RF.better(_run(39.0), ref)
-    assert not RF.better(_run(40.0), ref)                  # equal is not lower
-    assert not RF.better(_run(30.0, falls=1), ref)
-    assert not RF.better(_run(30.0, unlocks=1), ref)
-    assert not RF.better(_run(30.0, steps=7), ref)
-    assert not RF.better(_run(30.0, final="static_split_stance"), ref)
-    assert not RF.better(_run(30.0, crutch=5.01), ref)
-    assert not RF.better(_run(30.0, torso=20.01), ref)
-    assert not RF.better(_run(30.0, toe=0.0119), ref)
-    assert not RF.better(_run(None), ref)
+    ok = dict(crutch=4.9, torso=19.8)               # 2 % / 1 % below the reference's effort
+    assert RF.better(_run(39.0, **ok), ref)
+    assert not RF.better(_run(40.0, **ok), ref)      # equal is not lower
+    assert not RF.better(_run(30.0, falls=1, **ok), ref)
+    assert not RF.better(_run(30.0, unlocks=1, **ok), ref)
+    assert not RF.better(_run(30.0, steps=7, **ok), ref)
+    assert not RF.better(_run(30.0, final="static_split_stance", **ok), ref)
+    assert not RF.better(_run(30.0, toe=0.0119, **ok), ref)
+    assert not RF.better(_run(None, **ok), ref)
+    assert not RF.better(_run(42.0, **ok), _run(45.0))    # above the drive's 41.9 N m
+    # the effort margin: no higher is not enough, EFFORT_MARGIN below is needed
+    e = RF.EFFORT_MARGIN
+    assert not RF.better(_run(30.0, crutch=5.0, torso=19.8), ref)
+    assert not RF.better(_run(30.0, crutch=4.9, torso=20.0), ref)
+    assert not RF.better(_run(30.0, crutch=5.0 * (1 - 0.9 * e), torso=19.8), ref)
+    assert RF.better(_run(30.0, crutch=5.0 * (1 - 1.1 * e), torso=20.0 * (1 - 1.1 * e)), ref)
     m = RF.margins(_run(39.0, toe=0.010, crutch=4.0), ref)
     assert m["toe_clearance_m"] == pytest.approx(-0.002)
-    assert m["crutch_impulse_bw_s"] == pytest.approx(1.0)
+    assert m["crutch_impulse_bw_s"] == pytest.approx(5.0 * (1 - e) - 4.0)
+    assert m["hip_continuous_nm"] == pytest.approx(41.9 - 39.0)
 
 
 def _bowl(target_flex, target_torso, toe_floor_flex):
@@ -49,7 +56,9 @@ def _bowl(target_flex, target_torso, toe_floor_flex):
         t = P.to_value(P.P_TORSO_ANGLE_DEG, v[P.P_TORSO_ANGLE_DEG])
         hip = 30.0 + 0.05 * (f - target_flex) ** 2 + 0.2 * (t - target_torso) ** 2
         toe = 0.012 if toe_floor_flex is None else 0.012 + 0.001 * (f - toe_floor_flex)
-        return _run(hip, toe=toe)
+        # the reference (the table's defaults) has the effort; every other set 2 % less
+        less = 1.0 if list(v) == list(P.defaults()) else 0.98
+        return _run(hip, toe=toe, crutch=5.0 * less, torso=20.0 * less)
     return evaluate, calls
 
 
