@@ -11,6 +11,7 @@ One concept per module:
     discretised  Sec. 5.2: Euler transcription Eq. 5.8 with constraint forces, cost Eq. 5.9
     cycle        the whole walking cycle in the firmware's own parameters (firmware/control/gait)
     plots        figures like the seed's Figs. 5.2-5.4, 5.7-5.10
+    refine       the bench-in-the-loop refinement of a gait set (`gait optimize --bench-refine`)
     cli          `python -m host_tools gait reproduce|optimize`
     proof        the bench comparison of optimised and default sets (`make gait-optimize`)
 

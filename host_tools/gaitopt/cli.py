@@ -9,10 +9,10 @@
 optimize writes a parameter file that `params push` accepts (validated by firmware/params.py
 validate, the same table) and a JSON report; it exits 1 and writes no parameter file when the
 solver did not converge to a set that meets every constraint.  With --bench-refine the model's
-optimum is the start of a bench-in-the-loop search (refine.py: walk scenario runs on the dynamic
-plant, within --bench-budget seconds for the whole command, default 300 = the issue's 5 min per
-pilot); the file is then the best set that beats the default set on the bench under its
-constraints, and exit 1 (no file) when no evaluated set does.
+optimum (or the starting set) is the start of a bench-in-the-loop search (refine.py: runs of the
+default walking scenario on the dynamic plant, within --bench-budget seconds for the whole
+command, default 300 = the issue's 5 min per pilot); the file is then the best set that beats the
+default set on the bench under its constraints, and exit 1 (no file) when no evaluated set does.
 """
 import json
 import math
@@ -168,9 +168,10 @@ def cmd_optimize(args):
                       % (", ".join(P.TABLE[p][1] for p in RF.REFINE_DECISION),
                          os.path.relpath(RF.WALK_SCENARIO, RF.ROOT), refined["seed"]),
             "constraints": "against the default set on the same run: no fall, no loaded-knee "
-                           "unlock, every step, ended standing; crutch impulse and torso torque "
-                           "RMS no higher, minimum mid-swing toe clearance no lower, hip torque "
-                           "RMS within the drive's continuous 41.9 N m; hip torque RMS lower",
+                           "unlock, every step, seated at the end; crutch impulse and torso "
+                           "torque RMS %.1f %% below, minimum mid-swing toe clearance no lower, "
+                           "hip torque RMS within the drive's continuous 41.9 N m; hip torque "
+                           "RMS lower" % (100 * RF.EFFORT_MARGIN),
             "start": refined["start"], "stopped": refined["stopped"], "bench_runs": refined["bench_runs"],
             "seconds": refined["seconds"], "budget_s": args.bench_budget,
             "reference": refined["reference"], "best": refined["best"],
@@ -223,6 +224,8 @@ def cmd_optimize(args):
                                                             os.path.basename(rpath))]
     if refined is not None:
         b, r0 = refined["best"], refined["reference"]
+        if not model_converged:
+            header[1] = "pilot %.3f m / %.1f kg; the model did not converge (report)" % (h, m)
         header.append("bench-refined (default scenario, seed %d): bench hip RMS %.2f -> %.2f N m, "
                       "%d bench runs, %.0f s" % (refined["seed"], r0["hip_rms_nm"], b["hip_rms_nm"],
                                                  refined["bench_runs"], refined["seconds"]))
@@ -271,7 +274,7 @@ def register(sub):
                    help="cap on the solver's cost evaluations (default 300; COBYLA uses at least "
                    "one per parameter + 2)")
     o.add_argument("--bench-refine", action="store_true",
-                   help="refine the model's optimum on the bench (walk scenario runs on the "
+                   help="refine the model's optimum on the bench (default-scenario runs on the "
                    "dynamic plant, derivative-free; docs/optimal_gaits.md)")
     o.add_argument("--bench-budget", type=float, default=300.0, metavar="S",
                    help="wall-time budget of the whole command with --bench-refine (default "
