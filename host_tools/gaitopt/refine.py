@@ -64,7 +64,7 @@ HIP_CONTINUOUS_NM = 41.9         # the drive's continuous rating (cycle.HIP_CONT
 # reference's, not just no higher: the proof judges on other seeds, and the default set's crutch
 # impulse alone varies by up to 0.7 % between bench seeds 0-3 (p05, p25; docs/optimal_gaits.md
 # §4).  A first proof without it: the p25 set met "crutch no higher" on its seed and missed it,
-# by 0.1-1.1 %, on 3 of 4 others.
+# by 0.3-1.1 %, on the other three (seeds 0, 2, 3).
 EFFORT_MARGIN = 0.005
 
 
