@@ -184,6 +184,7 @@ def cmd_optimize(args):
             new = refined["best_values"]
             problems = paramfile.check(new)
             converged = not problems
+            report["converged"] = converged
             report["parameters"] = {P.TABLE[p][1]: P.to_value(p, new[p]) for p in C.DECISION}
             report["parameter_file"] = os.path.abspath(args.out) if converged else None
             report["validation"] = problems

@@ -56,8 +56,10 @@ def _bowl(target_flex, target_torso, toe_floor_flex):
         t = P.to_value(P.P_TORSO_ANGLE_DEG, v[P.P_TORSO_ANGLE_DEG])
         hip = 30.0 + 0.05 * (f - target_flex) ** 2 + 0.2 * (t - target_torso) ** 2
         toe = 0.012 if toe_floor_flex is None else 0.012 + 0.001 * (f - toe_floor_flex)
-        # the reference (the table's defaults) has the effort; every other set 2 % less
-        less = 1.0 if list(v) == list(P.defaults()) else 0.98
+        # the reference (the table's defaults in the searched rows) has the effort; every
+        # other set 2 % less
+        d = P.defaults()
+        less = 1.0 if all(v[p] == d[p] for p in RF.REFINE_DECISION) else 0.98
         return _run(hip, toe=toe, crutch=5.0 * less, torso=20.0 * less)
     return evaluate, calls
 
@@ -162,3 +164,39 @@ def test_proof_scenario_and_model_set():
     assert PF.model_params(1.7, 78.0, rep) == {"pilot_height_m": 1.7, "pilot_mass_kg": 78.0,
                                               "max_hip_flexion_deg": 30.2}
     assert PF.model_params(1.7, 78.0, {"model_parameters": None}) == PF.pilot_params(1.7, 78.0)
+
+
+def test_cli_bench_refine_writes_a_device_set_or_nothing(tmp_path, monkeypatch, capsys):
+    """`gait optimize --bench-refine` end to end with a stand-in bench (the model solve is
+    real, capped at 3 evaluations so it does not converge and the search starts at the default
+    set): the file it writes passes the firmware's own table (params validate), the report
+    says what the bench search did; with a bench nothing beats, exit 1 and no file."""
+    import json
+    import subprocess
+    import sys
+
+    from host_tools.__main__ import main
+
+    evaluate, calls = _bowl(25.0, 10.0, None)
+    monkeypatch.setattr(RF, "bench_walk", lambda v, seed=1: evaluate(v, seed))
+    out = tmp_path / "p.toml"
+    args = ["gait", "optimize", "--height", "1.62", "--mass", "64", "--max-iter", "3",
+            "--quiet", "--bench-refine", "--bench-budget", "1e9", "--out", str(out)]
+    assert main(args) == 0
+    rep = json.loads((tmp_path / "p.report.json").read_text())
+    assert rep["model_converged"] is False and rep["converged"] is True
+    br = rep["bench_refinement"]
+    assert br["start"].startswith("default set") and br["best"]["hip_rms_nm"] < \
+        br["reference"]["hip_rms_nm"]
+    assert len(br["history"]) == len(calls)
+    v = subprocess.run([sys.executable, "-m", "host_tools", "params", "validate", str(out)],
+                       cwd=RF.ROOT, capture_output=True, text=True)
+    assert v.returncode == 0, v.stdout + v.stderr
+    assert "bench-refined" in out.read_text()
+
+    evaluate, _ = _bowl(35.0, 6.0, None)          # the default set is the bowl's minimum
+    monkeypatch.setattr(RF, "bench_walk", lambda v, seed=1: evaluate(v, seed))
+    out2 = tmp_path / "q.toml"
+    assert main(args[:-1] + [str(out2)]) == 1
+    assert not out2.exists()
+    assert "no set beat the default set on the bench" in capsys.readouterr().err
