@@ -2,12 +2,17 @@
 
     gait optimize (--pilot FILE | --height M --mass KG) [--step-length M] [--step-time S]
                   [--torque-margin NM] [--clearance-margin M] [--pilot-rms-max NM]
-                  [--max-iter N] --out FILE.toml [--report FILE.json]
+                  [--max-iter N] [--bench-refine [--bench-budget S]]
+                  --out FILE.toml [--report FILE.json]
     gait reproduce [--out DIR] [--quick]      the seed's Chapter 5 runs and figures
 
 optimize writes a parameter file that `params push` accepts (validated by firmware/params.py
 validate, the same table) and a JSON report; it exits 1 and writes no parameter file when the
-solver did not converge to a set that meets every constraint.
+solver did not converge to a set that meets every constraint.  With --bench-refine the model's
+optimum (or the starting set) is the start of a bench-in-the-loop search (refine.py: runs of the
+default walking scenario on the dynamic plant, within --bench-budget seconds for the whole
+command, default 300 = the issue's 5 min per pilot); the file is then the best set that beats the
+default set on the bench under its constraints, and exit 1 (no file) when no evaluated set does.
 """
 import json
 import math
@@ -88,8 +93,11 @@ def _summary(r):
 
 
 def cmd_optimize(args):
+    import time
+
     from host_tools.gaitopt import cycle as C
 
+    t_command = time.perf_counter()
     values = _values_for(args)
     if args.max_iter < 1:
         raise UsageError("--max-iter must be at least 1")
@@ -119,6 +127,20 @@ def cmd_optimize(args):
     new = sol["values"]
     problems = paramfile.check(new)
     converged = sol["converged"] and not problems
+    refined = None
+    model_converged = converged
+    if args.bench_refine:
+        # the search starts at the model's optimum when the model converged; otherwise (and
+        # when the bench prefers it) at the starting set (refine.Refinement.solve)
+        from host_tools.gaitopt import refine as RF
+        say("  bench refinement (%s, seeds %s, budget %.0f s for the command)%s"
+            % (os.path.relpath(RF.WALK_SCENARIO, RF.ROOT), "/".join(map(str, RF.REFINE_SEEDS)),
+               args.bench_budget,
+               "" if converged else ": the model did not converge, the search starts at the "
+               "starting set"))
+        ref = RF.Refinement(values, new if converged else values, budget_s=args.bench_budget,
+                            progress=say)
+        refined = ref.solve(t_start=t_command)
     report = {
         "pilot": {"height_m": h, "mass_kg": m},
         "solver": {"method": "scipy.optimize COBYLA", "success": sol["success"],
@@ -138,6 +160,41 @@ def cmd_optimize(args):
         "parameter_file": os.path.abspath(args.out) if converged else None,
         "validation": problems,
     }
+    if refined is not None:
+        report["model_converged"] = model_converged
+        report["model_parameters"] = report["parameters"] if model_converged else None
+        report["bench_refinement"] = {
+            "method": "scipy.optimize COBYLA over %s, bench runs of %s (seed %s) as evaluations"
+                      % (", ".join(P.TABLE[p][1] for p in RF.REFINE_DECISION),
+                         os.path.relpath(RF.WALK_SCENARIO, RF.ROOT), refined["seed"]),
+            "constraints": "against the default set on the same run: no fall, no loaded-knee "
+                           "unlock, every step, seated at the end; crutch impulse and torso "
+                           "torque RMS %.1f %% below, minimum mid-swing toe clearance no lower, "
+                           "hip torque RMS within the drive's continuous 41.9 N m; hip torque "
+                           "RMS lower" % (100 * RF.EFFORT_MARGIN),
+            "start": refined["start"], "stopped": refined["stopped"], "bench_runs": refined["bench_runs"],
+            "seconds": refined["seconds"], "budget_s": args.bench_budget,
+            "reference": refined["reference"], "best": refined["best"],
+            "history": refined["history"]}
+        if refined["best_values"] is None:
+            converged = False
+            report["converged"] = False
+            report["parameter_file"] = None
+        else:
+            new = refined["best_values"]
+            problems = paramfile.check(new)
+            converged = not problems
+            report["converged"] = converged
+            report["parameters"] = {P.TABLE[p][1]: P.to_value(p, new[p]) for p in C.DECISION}
+            report["parameter_file"] = os.path.abspath(args.out) if converged else None
+            report["validation"] = problems
+            try:   # what the model says of the refined set (its constraints may now be missed)
+                rm = prob.cm.evaluate(new)
+                report["bench_refinement"]["model_of_refined"] = _summary(rm)
+                report["bench_refinement"]["model_margins_of_refined"] = {
+                    k: round(float(v), 4) for k, v in prob.margins(rm).items()}
+            except C.Infeasible as e:
+                report["bench_refinement"]["model_of_refined"] = {"infeasible": str(e)}
     rpath = args.report or (os.path.splitext(args.out)[0] + ".report.json")
     with open(rpath, "w", encoding="utf-8") as f:
         json.dump(report, f, indent=1)
@@ -151,8 +208,12 @@ def cmd_optimize(args):
                    ph["hip_rms_nm"][roles[1]]))
     say("  margins: " + ", ".join("%s %+.3g" % kv for kv in report["margins"].items()))
     if not converged:
-        why = problems[0] if problems else ("constraints not met" if not sol["feasible"]
-                                            else sol["message"])
+        if refined is not None:
+            why = problems[0] if problems else ("no set beat the default set on the bench: %s"
+                                                % refined["stopped"])
+        else:
+            why = problems[0] if problems else ("constraints not met" if not sol["feasible"]
+                                                else sol["message"])
         print("gait optimize: did not converge (%s, %d evaluations); no parameter file written; "
               "report %s" % (why, sol["iterations"], rpath), file=sys.stderr)
         return EXIT_NOT_CONVERGED  # an older file at --out is left as it was
@@ -162,7 +223,20 @@ def cmd_optimize(args):
                  o["hip_peak_nm"]),
               "COBYLA %d evaluations, %.1f s; report %s" % (sol["iterations"], sol["seconds"],
                                                             os.path.basename(rpath))]
+    if refined is not None:
+        b, r0 = refined["best"], refined["reference"]
+        if not model_converged:
+            header[1] = "pilot %.3f m / %.1f kg; the model did not converge (report)" % (h, m)
+        header.append("bench-refined (default scenario, seed %d): bench hip RMS %.2f -> %.2f N m, "
+                      "%d bench runs, %.0f s" % (refined["seed"], r0["hip_rms_nm"], b["hip_rms_nm"],
+                                                 refined["bench_runs"], refined["seconds"]))
     paramfile.write(args.out, paramfile.dumps(new, header=header))
+    if refined is not None:
+        print("gait optimize: wrote %s (bench-refined: bench hip RMS %.2f -> %.2f N m on the default "
+              "scenario, seed %d), report %s" % (args.out, refined["reference"]["hip_rms_nm"],
+                                                  refined["best"]["hip_rms_nm"], refined["seed"],
+                                                  rpath))
+        return 0
     print("gait optimize: wrote %s (hip RMS %.2f -> %.2f N m in the model), report %s"
           % (args.out, prob.baseline["hip_rms_nm"], o["hip_rms_nm"], rpath))
     return 0
@@ -200,6 +274,12 @@ def register(sub):
     o.add_argument("--max-iter", type=int, default=300, metavar="N",
                    help="cap on the solver's cost evaluations (default 300; COBYLA uses at least "
                    "one per parameter + 2)")
+    o.add_argument("--bench-refine", action="store_true",
+                   help="refine the model's optimum on the bench (default-scenario runs on the "
+                   "dynamic plant, derivative-free; docs/optimal_gaits.md)")
+    o.add_argument("--bench-budget", type=float, default=300.0, metavar="S",
+                   help="wall-time budget of the whole command with --bench-refine (default "
+                   "300 s)")
     o.add_argument("--out", required=True, metavar="FILE.toml", help="parameter file to write")
     o.add_argument("--report", metavar="FILE.json", help="report (default FILE.report.json)")
     o.add_argument("--quiet", action="store_true", help="no progress output")
