@@ -1549,6 +1549,114 @@ def dmp_pitch(r: ptr8, mount: int, q: ptr32, nd: ptr32) -> int:
         return 180000
     return a
 # ---- end i13 dmp_pitch --------------------------------------------------------------------
+# ---- i13 gate_eval (docs/performance.md 10.15) ---------------------------------------------
+@micropython.viper
+def gate_eval(meas: ptr32, g: ptr32, k: ptr32, tab: ptr32) -> int:
+    # firmware/control/knee_gate.py gate_eval_plain step for step: g = the lengths (G_*: thigh,
+    # shank, foot, torso CoM, mm), k = the results (K_*: ankle x 0-1, lowest z 2-3, CoM x 4,
+    # share 5-6, lift 7-8) and this kernel's scratch from K_SCRATCH = 9: the nine angles whose
+    # sines the kinematics use (pitch; per leg thigh, shank and their complements for the
+    # cosines), turned into sines in place by knee_gate.sin_q15 over tab (its _SIN table,
+    # 0..90 deg, all >= 0).  Signed words are sign-extended as in spline_sample.  Returns the
+    # feet-up bits.
+    h = 1
+    h <<= 31
+    pitch = (meas[4] ^ h) - h
+    k[9] = pitch
+    leg = 0
+    while leg < 2:
+        at = ((meas[leg] ^ h) - h) - pitch
+        ash = at - ((meas[2 + leg] ^ h) - h)
+        b = 10 + leg * 4
+        k[b] = at
+        k[b + 1] = ash
+        k[b + 2] = 90000 - at
+        k[b + 3] = 90000 - ash
+        leg += 1
+    j = 9
+    while j < 18:
+        a = (k[j] ^ h) - h
+        a = (a + 180000) % 360000 - 180000
+        neg = 0
+        if a < 0:
+            a = 0 - a
+            neg = 1
+        if a > 90000:
+            a = 180000 - a
+        i = a // 1000
+        if i >= 90:
+            sn = tab[90]
+        else:
+            s0 = tab[i]
+            sn = s0 + (tab[i + 1] - s0) * (a - i * 1000) // 1000
+        if neg:
+            sn = 0 - sn
+        k[j] = sn
+        j += 1
+    lt = g[0]
+    ls = g[1]
+    heel = g[2] * 220 // 1000
+    toe = g[2] - heel
+    com = 678 * ((g[3] * ((k[9] ^ h) - h)) >> 15)
+    ax0 = 0
+    ax1 = 0
+    lz0 = 0
+    lz1 = 0
+    leg = 0
+    while leg < 2:
+        b = 10 + leg * 4
+        st = (k[b] ^ h) - h
+        ss = (k[b + 1] ^ h) - h
+        kx = (lt * st) >> 15
+        kz = 0 - ((lt * ((k[b + 2] ^ h) - h)) >> 15)
+        ax = kx + ((ls * ss) >> 15)
+        az = kz - ((ls * ((k[b + 3] ^ h) - h)) >> 15)
+        k[leg] = ax
+        tz = az + ((toe * ss) >> 15)
+        hz = az - ((heel * ss) >> 15)
+        lz = hz
+        if tz < hz:
+            lz = tz
+        k[2 + leg] = lz
+        if leg == 0:
+            ax0 = ax
+            lz0 = lz
+        else:
+            ax1 = ax
+            lz1 = lz
+        com += 100 * ((lt * 433 // 1000 * st) >> 15)
+        com += 61 * (kx + ((ls * 606 // 1000 * ss) >> 15))
+        leg += 1
+    com_x = com // 1000
+    k[4] = com_x
+    d = ax0 - ax1
+    up = 0
+    lift = lz0 - lz1
+    k[7] = lift
+    if lift >= 5:
+        up = 1
+    lift = lz1 - lz0
+    k[8] = lift
+    if lift >= 5:
+        up |= 2
+    if d >= 80 or d <= -80:
+        sh = (com_x - ax1) * 1000 // d
+        if sh < 0:
+            sh = 0
+        elif sh > 1000:
+            sh = 1000
+        k[5] = sh
+        sh = (com_x - ax0) * 1000 // (0 - d)
+        if sh < 0:
+            sh = 0
+        elif sh > 1000:
+            sh = 1000
+        k[6] = sh
+    else:
+        k[5] = 500
+        k[6] = 500
+    return up
+# ---- end i13 gate_eval --------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -1569,6 +1677,7 @@ drive_fold = None
 read_fold = None    # 10.13
 can_tick = None
 dmp_pitch = None
+gate_eval = None    # 10.15
 
 if HAVE_VIPER:
     try:
@@ -1601,4 +1710,5 @@ if HAVE_VIPER:
     read_fold = _ns["read_fold"]
     can_tick = _ns["can_tick"]
     dmp_pitch = _ns["dmp_pitch"]
+    gate_eval = _ns["gate_eval"]
     _ns = None

@@ -36,6 +36,7 @@ from array import array
 from firmware.compat import const
 from firmware.control import fsm as F
 from firmware import fixed as X
+from firmware import kernels as _K
 
 LIFT_MM = const(5)          # a foot this much above the other one is off the ground
 SEPARATE_MM = const(80)      # ankles at least this far apart: the lever rule applies
@@ -95,6 +96,70 @@ G_SHANK = const(1)
 G_FOOT = const(2)
 G_TORSO_COM = const(3)
 
+# KneeGate.k, the kinematics of the last evaluation (mm, x forward, z up, relative to the hip),
+# written by gate_eval: ankle x and lowest foot point z per leg, the centre of mass x, the load
+# share per leg (per mille) and each foot's height above the other one.  Words K_SCRATCH on are
+# the viper kernel's own (its angles and sines), not results.
+K_AX = const(0)
+K_LZ = const(2)
+K_COM = const(4)
+K_SHARE = const(5)
+K_LIFT = const(7)
+K_SCRATCH = const(9)
+K_WORDS = const(18)
+
+
+def gate_eval_plain(meas, g, k, tab):
+    """The plain twin of kernels.gate_eval: the gate's kinematics (foot heights, centre of
+    mass, lever-rule load shares) from the angles in meas[] and the lengths g (G_*), into the
+    result words of k (K_*).  tab (the sine table) is the kernel's; the twin uses sin_q15.
+    Returns the feet-up bits (bit leg: that foot LIFT_MM or more above the other one)."""
+    pitch = meas[_M_PITCH]
+    lt = g[G_THIGH]
+    ls = g[G_SHANK]
+    heel = g[G_FOOT] * _HEEL_PM // 1000
+    toe = g[G_FOOT] - heel
+    # torso centre of mass ahead of the hip
+    com = _M_TORSO * ((g[G_TORSO_COM] * sin_q15(pitch)) >> 15)
+    for leg in range(2):
+        at = meas[_M_HIP_L + leg] - pitch              # thigh from the vertical, + forward
+        ash = at - meas[_M_KNEE_L + leg]               # shank
+        st = sin_q15(at)
+        ss = sin_q15(ash)
+        kx = (lt * st) >> 15
+        kz = -((lt * cos_q15(at)) >> 15)
+        ax = kx + ((ls * ss) >> 15)
+        az = kz - ((ls * cos_q15(ash)) >> 15)
+        k[K_AX + leg] = ax
+        # the foot is at right angles to the shank: toe ahead, heel behind
+        tz = az + ((toe * ss) >> 15)
+        hz = az - ((heel * ss) >> 15)
+        k[K_LZ + leg] = tz if tz < hz else hz
+        com += _M_THIGH * ((lt * _C_THIGH // 1000 * st) >> 15)
+        com += _M_SHANK * (kx + ((ls * _C_SHANK // 1000 * ss) >> 15))
+    com_x = com // 1000
+    k[K_COM] = com_x
+    d = k[K_AX] - k[K_AX + 1]
+    up = 0
+    for leg in range(2):
+        other = 1 - leg
+        lift = k[K_LZ + leg] - k[K_LZ + other]
+        k[K_LIFT + leg] = lift
+        if lift >= LIFT_MM:
+            up |= 1 << leg
+        if d >= SEPARATE_MM or d <= -SEPARATE_MM:
+            # lever rule: this leg's share = distance of the CoM from the other ankle
+            s = (com_x - k[K_AX + other]) * 1000 // (k[K_AX + leg] - k[K_AX + other])
+            k[K_SHARE + leg] = 0 if s < 0 else (1000 if s > 1000 else s)
+        else:
+            k[K_SHARE + leg] = 500
+    return up
+
+
+# the kernel where the runtime has viper (about 40 k instructions a call less on the M4: nine
+# sin_q15 calls), else the twin; test_kernels checks that they agree
+gate_eval = _K.gate_eval or gate_eval_plain
+
 
 def derive(values, plan):
     """Background (loop.derive_plan): the segment lengths of `values` into plan.gate_mm, so the
@@ -111,11 +176,8 @@ def derive(values, plan):
 
 class KneeGate:
     def __init__(self):
-        # segment lengths, mm (configure(), or the running plan's gate_mm in apply())
-        self.thigh_mm = 429
-        self.shank_mm = 499
-        self.foot_mm = 228
-        self.torso_com_mm = 515
+        # segment lengths, mm (configure(), or the running plan's gate_mm in apply()): use()
+        self.use(array("i", [429, 499, 228, 515]))
         # per leg: 0 idle, 1 holding an unlock back, 2 released (the plan's unlock passed)
         self.st = bytearray(2)
         self.wait_ms = array("i", [0, 0])
@@ -130,12 +192,17 @@ class KneeGate:
         self.timeouts = 0
         self.skips = 0
         self.held_ms = 0                 # ticks an unlock was held back (diagnostics)
-        # kinematics of the last evaluation (mm, x forward, z up, relative to the hip)
-        self.ankle_x = array("i", [0, 0])
-        self.low_z = array("i", [0, 0])
-        self.com_x = 0
-        self.share_pm = array("i", [500, 500])
-        self.lift_mm = array("i", [0, 0])
+        # kinematics of the last evaluation (K_*), one array for the kernel; the per-leg
+        # results also by name, as views of it
+        k = array("i", [0] * K_WORDS)
+        k[K_SHARE] = 500
+        k[K_SHARE + 1] = 500
+        self.k = k
+        v = memoryview(k)
+        self.ankle_x = v[K_AX:K_AX + 2]
+        self.low_z = v[K_LZ:K_LZ + 2]
+        self.share_pm = v[K_SHARE:K_SHARE + 2]
+        self.lift_mm = v[K_LIFT:K_LIFT + 2]
 
     def configure(self, values):
         """Background, for use without a plan (tests): the lengths of `values`."""
@@ -146,66 +213,30 @@ class KneeGate:
         self.use(p.gate_mm)
 
     def use(self, g):
+        """The lengths g (an int array, G_*: plan.gate_mm) for the next evaluations; kept by
+        reference, so measure() copies nothing while the plan stays the same."""
+        self._gm = g
         self.thigh_mm = g[G_THIGH]
         self.shank_mm = g[G_SHANK]
         self.foot_mm = g[G_FOOT]
         self.torso_com_mm = g[G_TORSO_COM]
 
     def evaluate(self, meas):
-        """Foot heights, centre of mass and load shares from the angles (tick-safe)."""
-        pitch = meas[_M_PITCH]
-        lt = self.thigh_mm
-        ls = self.shank_mm
-        heel = self.foot_mm * _HEEL_PM // 1000
-        toe = self.foot_mm - heel
-        # torso centre of mass ahead of the hip
-        com = _M_TORSO * ((self.torso_com_mm * sin_q15(pitch)) >> 15)
-        for leg in range(2):
-            at = meas[_M_HIP_L + leg] - pitch              # thigh from the vertical, + forward
-            ash = at - meas[_M_KNEE_L + leg]               # shank
-            st = sin_q15(at)
-            ss = sin_q15(ash)
-            kx = (lt * st) >> 15
-            kz = -((lt * cos_q15(at)) >> 15)
-            ax = kx + ((ls * ss) >> 15)
-            az = kz - ((ls * cos_q15(ash)) >> 15)
-            self.ankle_x[leg] = ax
-            # the foot is at right angles to the shank: toe ahead, heel behind
-            tz = az + ((toe * ss) >> 15)
-            hz = az - ((heel * ss) >> 15)
-            self.low_z[leg] = tz if tz < hz else hz
-            com += _M_THIGH * ((lt * _C_THIGH // 1000 * st) >> 15)
-            com += _M_SHANK * (kx + ((ls * _C_SHANK // 1000 * ss) >> 15))
-        self.com_x = com // 1000
-        d = self.ankle_x[0] - self.ankle_x[1]
-        for leg in range(2):
-            other = 1 - leg
-            self.lift_mm[leg] = self.low_z[leg] - self.low_z[other]
-            if d >= SEPARATE_MM or d <= -SEPARATE_MM:
-                # lever rule: this leg's share = distance of the CoM from the other ankle
-                s = (self.com_x - self.ankle_x[other]) * 1000 // (self.ankle_x[leg]
-                                                                  - self.ankle_x[other])
-                self.share_pm[leg] = 0 if s < 0 else (1000 if s > 1000 else s)
-            else:
-                self.share_pm[leg] = 500
+        """Foot heights, centre of mass and load shares from the angles (tick-safe): one
+        gate_eval call.  Returns the feet-up bits."""
+        return gate_eval(meas, self._gm, self.k, _SIN)
 
     def measure(self, meas, plan):
         """evaluate() with the running plan's segment lengths (tick-safe)."""
         g = plan.gate_mm if plan is not None else None
-        if g is not None:
+        if g is not None and g is not self._gm:
             self.use(g)
-        self.evaluate(meas)
+        return gate_eval(meas, self._gm, self.k, _SIN)
 
     def feet_up(self, meas, plan):
         """Bit leg set: that foot is LIFT_MM or more above the other one (the FSM's evidence
         at the step ends, fsm.LIFT_WAIT_MS).  Tick-safe; evaluates the kinematics."""
-        self.measure(meas, plan)
-        up = 0
-        if self.lift_mm[0] >= LIFT_MM:
-            up = 1
-        if self.lift_mm[1] >= LIFT_MM:
-            up |= 2
-        return up
+        return self.measure(meas, plan)
 
     def legs_unloaded(self, meas, plan):
         """Bit leg set: evidence that the leg carries (almost) nothing, for a walk-on from

@@ -1512,6 +1512,23 @@ def kernels_equal():
             import glue_cases
         n, bad, seen = glue_cases.compare_can_tick(1500, 1, K.can_tick)
         out["can_tick"] = [n, bad, seen]               # seen: 31 = every kind of result
+    if K.gate_eval is not None:
+        # 10.15: the knee gate's kinematics, kernel against twin and the old evaluate()
+        try:
+            from tests.firmware import test_kernels as TK
+        except ImportError:
+            import test_kernels as TK
+        from firmware.control import knee_gate as G
+        n = bad = 0
+        for meas, g in TK.gate_cases(1500):
+            want, up = TK._gate_reference(meas, g)
+            ka = array("i", [-9] * G.K_WORDS)
+            kb = array("i", [-9] * G.K_WORDS)
+            if (G.gate_eval_plain(meas, g, ka, G._SIN) != up or K.gate_eval(meas, g, kb, G._SIN) != up
+                    or list(ka[:G.K_SCRATCH]) != want or list(kb[:G.K_SCRATCH]) != want):
+                bad += 1
+            n += 1
+        out["gate_eval"] = [n, bad]
     return out
 
 
