@@ -149,6 +149,8 @@ _SD_I_TIME_MS = const(1)
 _SD_I_TORQUE_CMD_L = const(13)
 _SD_I_TORQUE_CMD_R = const(14)
 _STP_F_OTPW = const(8)
+_STP_S_LOCK = const(0)
+_STP_S_FLAGS = const(1)
 _STP_LOCKED = const(2)
 _STP_LOCKING = const(1)
 _STP_LOCK_FAULT = const(4)
@@ -382,6 +384,8 @@ def _check_copies():
         (_SD_I_TORQUE_CMD_L, SD.I_TORQUE_CMD_L),
         (_SD_I_TORQUE_CMD_R, SD.I_TORQUE_CMD_R),
         (_STP_F_OTPW, STP.F_OTPW),
+        (_STP_S_LOCK, STP.S_LOCK),
+        (_STP_S_FLAGS, STP.S_FLAGS),
         (_STP_LOCKED, STP.LOCKED),
         (_STP_LOCKING, STP.LOCKING),
         (_STP_LOCK_FAULT, STP.LOCK_FAULT),
@@ -478,6 +482,13 @@ class DriverHw:
         t.append(drives._st)
         self._rf_tab = tuple(t)
         self._read_fold = _K.read_fold or read_fold_plain
+        # the clutches' poll kernel and its arguments (state array, reply buffer, bus tuple,
+        # quiet replies) per clutch, made once: read() calls the kernel itself
+        t = []
+        for k in knees:
+            t += [k._s, k._r, k._bus, k._q]
+        self._kn = tuple(t)
+        self._stp_poll = STP.stp_poll
 
     def set_link(self, link):
         """The BLE link (a BleLink: the pilot's events, its tick, the app handler's link).
@@ -578,33 +589,40 @@ class DriverHw:
         # --- knee clutches: every tick while one moves (its lock state machine counts move
         # time in polls), at rest once per frame in its own slot; the lock state every tick ---
         # (the two legs written out: no loop, the per-leg bits folded into constants; the
-        # moving states are the odd ones, LOCKING 1 and UNLOCKING 3 (_check_copies); poll()
-        # returns the new lock state; a clutch's flags are 0 unless something is wrong)
-        knees = self.knees
+        # moving states are the odd ones, LOCKING 1 and UNLOCKING 3 (_check_copies); the poll
+        # kernel (stepper.stp_poll, the driver's poll() without its method call) returns the
+        # new lock state, or < 0 for the homing writes, which poll() does; the lock state and
+        # flags are words of the driver's state array; a clutch's flags are 0 unless something
+        # is wrong)
+        kn = self._kn
         locked = 0
-        k = knees[0]
-        st = k.lock_state
+        ks = kn[0]
+        st = ks[_STP_S_LOCK]
         if st & 1 or slot == SLOT_CLUTCH_L:
-            st = k.poll()
+            st = self._stp_poll(ks, kn[1], kn[2], kn[3])
+            if st < 0:
+                st = self.knees[0].poll()      # (re-referencing after homing: writes)
         if st == _STP_LOCKED:
             locked = 1
         elif st == _STP_LOCK_FAULT:
             flags |= _SV_SF_KNEE_LOCK_L
-        kf = k.flags
+        kf = ks[_STP_S_FLAGS]
         if kf:
             if kf & _STP_DRV:
                 flags |= _SV_SF_KNEE_DRV_L
             if kf & _STP_F_OTPW:
                 flags |= _SV_SF_KNEE_WARN
-        k = knees[1]
-        st = k.lock_state
+        ks = kn[4]
+        st = ks[_STP_S_LOCK]
         if st & 1 or slot == SLOT_CLUTCH_R:
-            st = k.poll()
+            st = self._stp_poll(ks, kn[5], kn[6], kn[7])
+            if st < 0:
+                st = self.knees[1].poll()
         if st == _STP_LOCKED:
             locked |= 2
         elif st == _STP_LOCK_FAULT:
             flags |= _SV_SF_KNEE_LOCK_L << 1
-        kf = k.flags
+        kf = ks[_STP_S_FLAGS]
         if kf:
             if kf & _STP_DRV:
                 flags |= _SV_SF_KNEE_DRV_L << 1
@@ -626,27 +644,27 @@ class DriverHw:
         # legs written out.)  The lock state after the command goes into the log record here:
         # log() comes next in every tick (loop.py), so it does not read both clutches again.
         kc = out[_L_O_KNEE_CMD]
-        knees = self.knees
+        kn = self._kn
         r = self.rec
-        k = knees[0]
-        st = k.lock_state
+        ks = kn[0]
+        st = ks[_STP_S_LOCK]
         if kc & 1:
             if st == _STP_UNLOCKED or st == _STP_UNLOCKING:
-                k.lock()
-                st = k.lock_state
+                self.knees[0].lock()
+                st = ks[_STP_S_LOCK]
         elif st == _STP_LOCKED or st == _STP_LOCKING:
-            k.unlock()
-            st = k.lock_state
+            self.knees[0].unlock()
+            st = ks[_STP_S_LOCK]
         r[_SD_I_KNEE_LOCK_L] = st
-        k = knees[1]
-        st = k.lock_state
+        ks = kn[4]
+        st = ks[_STP_S_LOCK]
         if kc & 2:
             if st == _STP_UNLOCKED or st == _STP_UNLOCKING:
-                k.lock()
-                st = k.lock_state
+                self.knees[1].lock()
+                st = ks[_STP_S_LOCK]
         elif st == _STP_LOCKED or st == _STP_LOCKING:
-            k.unlock()
-            st = k.lock_state
+            self.knees[1].unlock()
+            st = ks[_STP_S_LOCK]
         r[_SD_I_KNEE_LOCK_R] = st
         cue = self.cue
         if cue is not None:

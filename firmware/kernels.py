@@ -1657,6 +1657,161 @@ def gate_eval(meas: ptr32, g: ptr32, k: ptr32, tab: ptr32) -> int:
         k[6] = 500
     return up
 # ---- end i13 gate_eval --------------------------------------------------------------------
+# ---- i13 stp_poll (docs/performance.md 10.15) ----------------------------------------------
+@micropython.viper
+def stp_poll(s: ptr32, r: ptr8, bus, q: ptr8) -> int:
+    # firmware/drivers/stepper.py poll_plain step for step, with decode_plain, stall_plain and
+    # fault_plain written out; the state words (S_*), the registers and every bit are named
+    # there.  bus = (cs, write_readinto, RAMP_STAT datagram, DRV_STATUS datagram, r as an
+    # object).  S_PENDING and the two S_QF_* words may be -1: sign-extended as in
+    # spline_sample.  Returns the lock state, or -1 (R_HOMING).
+    h = 1
+    h <<= 31
+    if s[16] >= 2:
+        return -1
+    nxt = s[14]
+    cs = bus[0]
+    cs(0)
+    if nxt == 0x35:
+        s[14] = 0x6F
+        bus[1](bus[2], bus[4])
+    else:
+        s[14] = 0x35
+        bus[1](bus[3], bus[4])
+    cs(1)
+    s[10] = (s[10] + 1) & 0x3FFFFFFF
+    answered = (s[13] ^ h) - h
+    s[13] = nxt
+    o = 0
+    qf = 18
+    if answered == 0x6F:
+        o = 5
+        qf = 19
+    quiet = 0
+    if ((answered == 0x35 or answered == 0x6F) and s[1] == (s[qf] ^ h) - h and r[0] == q[o]
+            and r[1] == q[o + 1] and r[2] == q[o + 2] and r[3] == q[o + 3] and r[4] == q[o + 4]):
+        s[3] = r[0]
+    else:
+        # the decode (decode_plain)
+        stall = 0
+        st = r[0]
+        allzero = 0
+        bad = 0
+        if st == 0xFF or st == 0:
+            if st == 0xFF and r[1] == 0xFF and r[2] == 0xFF and r[3] == 0xFF and r[4] == 0xFF:
+                bad = 1
+            if st == 0 and r[1] == 0 and r[2] == 0 and r[3] == 0 and r[4] == 0:
+                allzero = 1
+                if answered == 0x6F:
+                    bad = 1
+        if bad:
+            s[11] = (s[11] + 1) & 0x3FFFFFFF
+            if s[12] < 1000:
+                s[12] = s[12] + 1
+            if s[12] >= 2:
+                s[1] = s[1] | 0x100
+                s[2] = s[2] | 0x100
+        else:
+            f = s[1]
+            if allzero == 0:
+                s[12] = 0
+                f &= ~0x100
+            s[3] = st
+            f = (f & ~3) | (st & 3)
+            quiet = 1 - allzero
+            if answered == 0x35:
+                s[1] = f
+                s[2] = s[2] | f
+                rs = (r[3] << 8) | r[4]
+                s[4] = rs
+                if rs & 0x40:
+                    stall = 1
+                    quiet = 0
+            elif answered == 0x6F:
+                hi = r[1]
+                s[5] = hi
+                s[6] = r[2] & 0x1F
+                s[7] = ((r[3] & 0x03) << 8) | r[4]
+                f = (f & ~0x7C) | ((hi & 0x1E) << 1)
+                if hi & 0x60:
+                    f |= 0x40
+                s[1] = f
+                s[2] = s[2] | f
+                if hi & 1:
+                    quiet = 0
+                    if s[0] == 1 or s[0] == 3:
+                        stall = 1
+            else:
+                s[1] = f
+                s[2] = s[2] | f
+        if stall:
+            # stall_plain
+            if s[16] == 1:
+                s[16] = 2
+            elif s[16] == 0 and (s[0] == 1 or s[0] == 3):
+                s[22] = s[22] + 1
+                s[1] = s[1] | 0x80
+                s[2] = s[2] | 0x80
+                s[20] = 0
+                s[16] = 0
+                if s[0] != 4:
+                    s[0] = 4
+                    s[23] = s[23] + 1
+        if answered == 0x35 or answered == 0x6F:
+            if quiet:
+                q[o] = r[0]
+                q[o + 1] = r[1]
+                q[o + 2] = r[2]
+                q[o + 3] = r[3]
+                q[o + 4] = r[4]
+                s[qf] = s[1]
+            else:
+                s[18] = -1
+                s[19] = -1
+        else:
+            s[18] = -1
+            s[19] = -1
+    ls = s[0]
+    fault = 0
+    if s[1] & 0x137:
+        fault = 1
+    elif ls & 1:
+        m = s[8] + 1
+        s[8] = m
+        if s[15] > 0:
+            s[15] = s[15] - 1
+        elif (s[3] & 0x20) and s[12] == 0:
+            if s[16] == 1:
+                s[1] = s[1] | 0x800
+                s[2] = s[2] | 0x800
+                fault = 1
+            else:
+                if ls == 1:
+                    ls = 2
+                else:
+                    ls = 0
+                s[0] = ls
+                s[9] = m
+                return ls
+        if fault == 0:
+            limit = s[17]
+            if s[16] == 1:
+                limit = limit + limit
+            if m > limit:
+                s[21] = s[21] + 1
+                s[1] = s[1] | 0x200
+                s[2] = s[2] | 0x200
+                fault = 1
+    if fault:
+        # fault_plain
+        s[20] = 0
+        s[16] = 0
+        if s[0] != 4:
+            s[0] = 4
+            s[23] = s[23] + 1
+        return s[0]
+    return ls
+# ---- end i13 stp_poll ---------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -1678,6 +1833,7 @@ read_fold = None    # 10.13
 can_tick = None
 dmp_pitch = None
 gate_eval = None    # 10.15
+stp_poll = None
 
 if HAVE_VIPER:
     try:
@@ -1711,4 +1867,5 @@ if HAVE_VIPER:
     can_tick = _ns["can_tick"]
     dmp_pitch = _ns["dmp_pitch"]
     gate_eval = _ns["gate_eval"]
+    stp_poll = _ns["stp_poll"]
     _ns = None

@@ -202,8 +202,8 @@ class Bench:
         self.hw._link_tick = link.tick
         self.problems = self.hw.start(dmp_image=stand_in_dmp_image())
         for leg in range(2):
-            knees[leg].timeout_ms = max(knees[leg].timeout_ms,
-                                        self.values[P.P_KNEE_LOCK_TIMEOUT_MS])
+            knees[leg].set_timeout(max(knees[leg].timeout_ms,
+                                       self.values[P.P_KNEE_LOCK_TIMEOUT_MS]))
         store.save(self.values)
         # Boot from the card, as firmware/main.py does on a board: before_boot(bench, store) may
         # write or damage the parameter slots first (fault campaigns); the loop then runs on

@@ -9,11 +9,19 @@
 # Tick API (allocation-free, never raises): poll(), lock(), unlock().
 # Background API (may allocate): init(), write_reg(), read_reg().
 #
+# The driver's state is one int array (TMC5130._s, S_* below; the public names read as
+# attributes through __getattr__), so that poll() is one kernel call (kernels.stp_poll, or its
+# plain twin poll_plain here) and the hardware layer reads a clutch's lock state and flags as
+# array words (docs/performance.md 10.15).
+#
 # Every SPI access is one 40-bit datagram (FS §2): byte 0 = W bit | address, bytes 1..4 = data,
 # MSB first.  The chip answers with SPI_STATUS and the data belonging to the PREVIOUS datagram
 # (pipelining, FS §2), so the driver remembers what it asked for last (`_pending`) and decodes
 # each reply as the answer to that earlier request.
+from array import array
+
 from firmware.compat import const
+from firmware import kernels as _K
 
 # Register addresses (FS §4).
 GCONF = const(0x00)
@@ -156,6 +164,213 @@ def ramp_registers(profile, fclk_hz):
     return regs
 
 
+# State words of TMC5130._s.  The names in _STATE_NAMES read as attributes (drv.lock_state);
+# they are written only through the array (set_timeout() for the move limit).
+S_LOCK = const(0)          # lock_state
+S_FLAGS = const(1)         # flags
+S_SEEN = const(2)          # flags_seen
+S_STATUS = const(3)        # status: last SPI_STATUS byte
+S_RAMP = const(4)          # ramp_stat: last RAMP_STAT (14 bits)
+S_DRV_HI = const(5)        # drv_hi: last DRV_STATUS bits 31..24
+S_CS = const(6)            # cs_actual: last actual current scale (DRV_STATUS[20:16])
+S_SG = const(7)            # sg_result: last stallGuard2 load value (DRV_STATUS[9:0])
+S_MOVE = const(8)          # move_ms: polls since the current move was commanded
+S_LAST_MOVE = const(9)     # last_move_ms: duration of the last completed move (polls)
+S_XFERS = const(10)        # transfers
+S_BAD = const(11)          # bad_replies
+S_BAD_RUN = const(12)      # consecutive implausible replies
+S_PENDING = const(13)      # what the previous datagram asked for (_PENDING_NONE: a write)
+S_NEXT = const(14)         # the register poll() reads next
+S_SETTLE = const(15)       # replies still ignored after a go-to
+S_HOME = const(16)         # 0 idle, 1 running into the stop, 2/3 re-referencing
+S_TIMEOUT = const(17)      # timeout_ms: a move's limit, polls (set_timeout)
+S_QF_RS = const(18)        # .flags after the last quiet RAMP_STAT reply (-1: none, see __init__)
+S_QF_DS = const(19)        # the same for DRV_STATUS
+S_HOMED = const(20)        # homed: XACTUAL agrees with the tang (cleared by every LOCK_FAULT)
+S_TIMEOUTS = const(21)     # timeouts
+S_STALLS = const(22)       # stalls
+S_LOCK_FAULTS = const(23)  # lock_faults
+S_WORDS = const(24)
+
+_STATE_NAMES = {
+    "lock_state": S_LOCK, "flags": S_FLAGS, "flags_seen": S_SEEN, "status": S_STATUS,
+    "ramp_stat": S_RAMP, "drv_hi": S_DRV_HI, "cs_actual": S_CS, "sg_result": S_SG,
+    "move_ms": S_MOVE, "last_move_ms": S_LAST_MOVE, "transfers": S_XFERS,
+    "bad_replies": S_BAD, "_bad_run": S_BAD_RUN, "_pending": S_PENDING, "_next_read": S_NEXT,
+    "_settle": S_SETTLE, "_home_phase": S_HOME, "timeout_ms": S_TIMEOUT, "_qf_rs": S_QF_RS,
+    "_qf_ds": S_QF_DS, "homed": S_HOMED, "timeouts": S_TIMEOUTS, "stalls": S_STALLS,
+    "lock_faults": S_LOCK_FAULTS,
+}
+
+# poll_plain / kernels.stp_poll: the result when the driver is re-referencing after homing
+# (_home_phase 2, 3): poll() writes instead (_poll_homing); every other result is the new
+# lock state
+R_HOMING = const(-1)
+
+
+def _raise_s(s, bit):
+    s[S_FLAGS] |= bit
+    s[S_SEEN] |= bit
+
+
+def fault_plain(s):
+    """Whatever went wrong, steps may have been lost: home before the next move."""
+    s[S_HOMED] = 0
+    s[S_HOME] = 0
+    if s[S_LOCK] != LOCK_FAULT:
+        s[S_LOCK] = LOCK_FAULT
+        s[S_LOCK_FAULTS] += 1
+
+
+def stall_plain(s):
+    hp = s[S_HOME]
+    if hp == 1:
+        s[S_HOME] = 2                    # the end stop: re-reference on the next poll
+        return
+    ls = s[S_LOCK]
+    if hp == 0 and (ls == LOCKING or ls == UNLOCKING):
+        s[S_STALLS] += 1
+        _raise_s(s, F_STALL)
+        fault_plain(s)
+
+
+def decode_plain(s, r, answered):
+    """Decode the reply r as the answer to `answered`.  Returns 1 for a quiet reply
+    (plausible, not all zero, no stall or stop event): one whose decode depends on nothing
+    but the reply and .flags (poll() may skip decoding it again), else 0."""
+    st = r[0]
+    # MISO stuck / chip unpowered (FS §11 "no response"): an all-ones reply (0xFF status
+    # would mean both stop switches, which are not wired) or an all-zero DRV_STATUS reply
+    # (impossible: either stst = 1 or CS_ACTUAL >= IHOLD > 0).  (Tested only when the
+    # status byte is one of the two: the other bytes need not be looked at otherwise.)
+    allzero = False
+    if st == 0xFF or st == 0:
+        allones = st == 0xFF and r[1] == 0xFF and r[2] == 0xFF and r[3] == 0xFF and r[4] == 0xFF
+        allzero = st == 0 and r[1] == 0 and r[2] == 0 and r[3] == 0 and r[4] == 0
+        if allones or (allzero and answered == DRV_STATUS):
+            s[S_BAD] = (s[S_BAD] + 1) & 0x3FFFFFFF
+            if s[S_BAD_RUN] < 1000:
+                s[S_BAD_RUN] += 1
+            if s[S_BAD_RUN] >= _NO_RESPONSE_AFTER:
+                _raise_s(s, F_NO_RESPONSE)
+            return 0
+    # .flags computed in a local and stored once (flags_seen once: every bit .flags ever
+    # had is in flags_seen already, each setter ORs both)
+    f = s[S_FLAGS]
+    if not allzero:
+        s[S_BAD_RUN] = 0
+        f &= ~F_NO_RESPONSE
+    s[S_STATUS] = st
+    # SPI_STATUS reset_flag / driver_error are F_RESET / F_DRIVER_ERROR bit for bit
+    f = (f & ~(F_RESET | F_DRIVER_ERROR)) | (st & (ST_RESET_FLAG | ST_DRIVER_ERROR))
+    quiet = 0 if allzero else 1
+    if answered == RAMP_STAT:
+        s[S_FLAGS] = f
+        s[S_SEEN] |= f
+        rs = (r[3] << 8) | r[4]
+        s[S_RAMP] = rs
+        if rs & RS_EVENT_STOP_SG:
+            stall_plain(s)
+            quiet = 0
+    elif answered == DRV_STATUS:
+        hi = r[1]
+        s[S_DRV_HI] = hi
+        s[S_CS] = r[2] & 0x1F
+        s[S_SG] = ((r[3] & 0x03) << 8) | r[4]
+        # ot, otpw, s2ga, s2gb are F_OT .. F_S2GB one bit up (checked at import)
+        f = (f & ~_DS_FLAGS) | ((hi & _DS_SHIFTED) << 1)
+        if hi & (DS_OLA | DS_OLB):
+            f |= F_OPEN_LOAD
+        s[S_FLAGS] = f
+        s[S_SEEN] |= f
+        # stallGuard is meaningful only while moving (FS §6: at standstill it is not valid)
+        if hi & DS_STALLGUARD:
+            quiet = 0
+            ls = s[S_LOCK]
+            if ls == LOCKING or ls == UNLOCKING:
+                stall_plain(s)
+    else:
+        s[S_FLAGS] = f
+        s[S_SEEN] |= f
+    return quiet
+
+
+def poll_plain(s, r, bus, q):
+    """The plain twin of kernels.stp_poll: poll() up to its homing writes.  s = TMC5130._s,
+    r = the 5-byte reply buffer, bus = (cs.value, spi.write_readinto, the RAMP_STAT and the
+    DRV_STATUS read datagrams, r: the kernel hands the buffer on as an object), q = the last quiet RAMP_STAT reply (bytes 0..4) and DRV_STATUS
+    reply (5..9).  One datagram: read RAMP_STAT and DRV_STATUS alternately (each reply carries
+    the other one's data, FS §2), then the lock state machine.  Returns the lock state, or
+    R_HOMING (nothing done) while re-referencing after homing."""
+    if s[S_HOME] >= 2:
+        return R_HOMING
+    # the read datagram, then its reply decoded unless it is the quiet reply already decoded
+    # for that register (see TMC5130.__init__)
+    nxt = s[S_NEXT]
+    cs = bus[0]
+    cs(0)
+    if nxt == RAMP_STAT:
+        s[S_NEXT] = DRV_STATUS
+        bus[1](bus[2], bus[4])
+    else:
+        s[S_NEXT] = RAMP_STAT
+        bus[1](bus[3], bus[4])
+    cs(1)
+    s[S_XFERS] = (s[S_XFERS] + 1) & 0x3FFFFFFF
+    answered = s[S_PENDING]
+    s[S_PENDING] = nxt
+    if answered == RAMP_STAT or answered == DRV_STATUS:
+        o = 0 if answered == RAMP_STAT else 5
+        qf = S_QF_RS if answered == RAMP_STAT else S_QF_DS
+        if (s[S_FLAGS] == s[qf] and r[0] == q[o] and r[1] == q[o + 1] and r[2] == q[o + 2]
+                and r[3] == q[o + 3] and r[4] == q[o + 4]):
+            s[S_STATUS] = r[0]
+        elif decode_plain(s, r, answered):
+            for i in range(5):
+                q[o + i] = r[i]
+            s[qf] = s[S_FLAGS]
+        else:
+            s[S_QF_RS] = -1            # (a bad reply also changes what the other one means)
+            s[S_QF_DS] = -1
+    else:
+        s[S_QF_RS] = -1
+        s[S_QF_DS] = -1
+        decode_plain(s, r, answered)
+    ls = s[S_LOCK]
+    if s[S_FLAGS] & _LOSS_OF_CONTROL:
+        # Driver off, shorted or silent: the tang position can no longer be vouched for.
+        fault_plain(s)
+        return s[S_LOCK]
+    if ls & 1:                         # LOCKING or UNLOCKING (the odd states, checked below)
+        m = s[S_MOVE] + 1
+        s[S_MOVE] = m
+        if s[S_SETTLE] > 0:
+            s[S_SETTLE] -= 1
+        elif (s[S_STATUS] & ST_POSITION_REACHED) and s[S_BAD_RUN] == 0:
+            if s[S_HOME] == 1:
+                # travelled the whole way without meeting the stop: no reference
+                _raise_s(s, F_HOME_FAILED)
+                fault_plain(s)
+                return s[S_LOCK]
+            ls = LOCKED if ls == LOCKING else UNLOCKED
+            s[S_LOCK] = ls
+            s[S_LAST_MOVE] = m
+            return ls
+        limit = s[S_TIMEOUT]
+        if s[S_HOME] == 1:
+            limit = limit + limit
+        if m > limit:
+            s[S_TIMEOUTS] += 1
+            _raise_s(s, F_LOCK_TIMEOUT)
+            fault_plain(s)
+            return s[S_LOCK]
+    return ls
+
+
+# the kernel where the runtime has viper, else the twin (test_stepper: they agree)
+stp_poll = _K.stp_poll or poll_plain
+
+
 class TMC5130:
     """One TMC5130A behind chip-select `cs` on `spi` (SPI mode 3, <= 4 MHz, FS §1)."""
 
@@ -167,6 +382,8 @@ class TMC5130:
         self._cs(1)
         self._w = bytearray(5)
         self._r = bytearray(5)
+        s = array("i", [0] * S_WORDS)
+        self._s = s
         self.lock_pos = lock_pos
         self.unlock_pos = unlock_pos
         self.stop_pos = stop_pos
@@ -174,48 +391,43 @@ class TMC5130:
         span = lock_pos - stop_pos if lock_pos > stop_pos else stop_pos - lock_pos
         step = span + _HOME_OVERTRAVEL
         self._home_target = stop_pos - step if stop_pos <= unlock_pos else stop_pos + step
-        self.homed = False       # XACTUAL agrees with the tang (cleared by every LOCK_FAULT)
-        self._home_phase = 0     # 0 idle, 1 running into the stop, 2/3 re-referencing
         self._final = 0          # where to go after homing
         self.homings = 0
-        self.timeout_ms = timeout_ms
+        s[S_TIMEOUT] = timeout_ms
         self.fclk_hz = fclk_hz
         self.ramp = ramp_registers(profile, fclk_hz)
-        self.lock_state = UNLOCKED
-        self.flags = 0
-        self.flags_seen = 0
-        self.status = 0          # last SPI_STATUS byte
-        self.ramp_stat = 0       # last RAMP_STAT (14 bits)
-        self.drv_hi = 0          # last DRV_STATUS bits 31..24
-        self.sg_result = 0       # last stallGuard2 load value (DRV_STATUS[9:0])
-        self.cs_actual = 0       # last actual current scale (DRV_STATUS[20:16])
+        s[S_LOCK] = UNLOCKED
         self.version = 0         # IOIN[31:24] read by init()
-        self.move_ms = 0         # polls since the current move was commanded
-        self.last_move_ms = 0    # duration of the last completed move (polls)
-        # counters
-        self.transfers = 0
-        self.bad_replies = 0
-        self.timeouts = 0
-        self.stalls = 0
-        self.lock_faults = 0
-        self._bad_run = 0
-        self._pending = _PENDING_NONE
-        self._next_read = RAMP_STAT
-        self._settle = 0
+        s[S_PENDING] = _PENDING_NONE
+        s[S_NEXT] = RAMP_STAT
         # poll()'s two read datagrams, constant (address byte, zero data): no byte stores
-        self._w_rs = bytearray(5)
-        self._w_rs[0] = RAMP_STAT
-        self._w_ds = bytearray(5)
-        self._w_ds[0] = DRV_STATUS
+        w_rs = bytearray(5)
+        w_rs[0] = RAMP_STAT
+        w_ds = bytearray(5)
+        w_ds[0] = DRV_STATUS
+        self._bus = (self._cs, self._xfer_spi, w_rs, w_ds, self._r)
         # The last "quiet" reply decoded for each of the two polled registers (good, no stall
-        # or stop event) and .flags as that decode left them.  The same reply again with the
-        # same flags decodes to exactly the same state (_decode is a function of the reply and
-        # the flags there), so poll() skips the decode: a clutch at rest answers the same two
+        # or stop event: RAMP_STAT in bytes 0..4, DRV_STATUS in 5..9) and .flags as that
+        # decode left them (S_QF_RS, S_QF_DS).  The same reply again with the same flags
+        # decodes to exactly the same state (the decode is a function of the reply and the
+        # flags there), so poll() skips the decode: a clutch at rest answers the same two
         # replies for seconds.  Any other datagram (_xfer) forgets both (flags -1).
-        self._q_rs = bytearray(5)
-        self._q_ds = bytearray(5)
-        self._qf_rs = -1
-        self._qf_ds = -1
+        self._q = bytearray(10)
+        s[S_QF_RS] = -1
+        s[S_QF_DS] = -1
+        self._poll = stp_poll
+
+    def __getattr__(self, name):
+        # Only called for names that are no instance attribute: the state words' names
+        # (_STATE_NAMES).  Not for the tick, which reads self._s itself.
+        i = _STATE_NAMES.get(name)
+        if i is None:
+            raise AttributeError(name)
+        return self._s[i]
+
+    def set_timeout(self, ms):
+        """The limit of a move (timeout_ms), polls (background)."""
+        self._s[S_TIMEOUT] = ms
 
     # ------------------------------------------------------------------ datagram layer
     def _xfer(self, addr_byte, value):
@@ -230,225 +442,90 @@ class TMC5130:
         self._cs(0)
         self._xfer_spi(w, self._r)
         self._cs(1)
-        self.transfers = (self.transfers + 1) & 0x3FFFFFFF   # stays a small int (31-bit port)
-        self._qf_rs = -1       # poll()'s quiet-reply shortcut: not across another datagram
-        self._qf_ds = -1
-        self._decode(self._pending)
-        self._pending = _PENDING_NONE if addr_byte & _WRITE else addr_byte
-
-    def _decode(self, answered):
-        """Decode the reply in _r as the answer to `answered`.  Returns 1 for a quiet reply
-        (plausible, not all zero, no stall or stop event): one whose decode depends on nothing
-        but the reply and .flags (poll() may skip decoding it again), else 0."""
-        r = self._r
-        st = r[0]
-        # MISO stuck / chip unpowered (FS §11 "no response"): an all-ones reply (0xFF status
-        # would mean both stop switches, which are not wired) or an all-zero DRV_STATUS reply
-        # (impossible: either stst = 1 or CS_ACTUAL >= IHOLD > 0).  (Tested only when the
-        # status byte is one of the two: the other bytes need not be looked at otherwise.)
-        allzero = False
-        if st == 0xFF or st == 0:
-            allones = st == 0xFF and r[1] == 0xFF and r[2] == 0xFF and r[3] == 0xFF and r[4] == 0xFF
-            allzero = st == 0 and r[1] == 0 and r[2] == 0 and r[3] == 0 and r[4] == 0
-            if allones or (allzero and answered == DRV_STATUS):
-                self.bad_replies = (self.bad_replies + 1) & 0x3FFFFFFF
-                if self._bad_run < 1000:
-                    self._bad_run += 1
-                if self._bad_run >= _NO_RESPONSE_AFTER:
-                    self._raise(F_NO_RESPONSE)
-                return 0
-        # .flags computed in a local and stored once (flags_seen once: every bit .flags ever
-        # had is in flags_seen already, each setter ORs both)
-        f = self.flags
-        if not allzero:
-            self._bad_run = 0
-            f &= ~F_NO_RESPONSE
-        self.status = st
-        # SPI_STATUS reset_flag / driver_error are F_RESET / F_DRIVER_ERROR bit for bit
-        f = (f & ~(F_RESET | F_DRIVER_ERROR)) | (st & (ST_RESET_FLAG | ST_DRIVER_ERROR))
-        quiet = 0 if allzero else 1
-        if answered == RAMP_STAT:
-            self.flags = f
-            self.flags_seen |= f
-            rs = (r[3] << 8) | r[4]
-            self.ramp_stat = rs
-            if rs & RS_EVENT_STOP_SG:
-                self._stall()
-                quiet = 0
-        elif answered == DRV_STATUS:
-            hi = r[1]
-            self.drv_hi = hi
-            self.cs_actual = r[2] & 0x1F
-            self.sg_result = ((r[3] & 0x03) << 8) | r[4]
-            # ot, otpw, s2ga, s2gb are F_OT .. F_S2GB one bit up (checked at import)
-            f = (f & ~_DS_FLAGS) | ((hi & _DS_SHIFTED) << 1)
-            if hi & (DS_OLA | DS_OLB):
-                f |= F_OPEN_LOAD
-            self.flags = f
-            self.flags_seen |= f
-            # stallGuard is meaningful only while moving (FS §6: at standstill it is not valid)
-            if hi & DS_STALLGUARD:
-                quiet = 0
-                if self.lock_state == LOCKING or self.lock_state == UNLOCKING:
-                    self._stall()
-        else:
-            self.flags = f
-            self.flags_seen |= f
-        return quiet
+        s = self._s
+        s[S_XFERS] = (s[S_XFERS] + 1) & 0x3FFFFFFF   # stays a small int (31-bit port)
+        s[S_QF_RS] = -1        # poll()'s quiet-reply shortcut: not across another datagram
+        s[S_QF_DS] = -1
+        decode_plain(s, self._r, s[S_PENDING])
+        s[S_PENDING] = _PENDING_NONE if addr_byte & _WRITE else addr_byte
 
     def _raise(self, bit):
-        self.flags |= bit
-        self.flags_seen |= bit
-
-    def _stall(self):
-        if self._home_phase == 1:
-            self._home_phase = 2             # the end stop: re-reference on the next poll
-            return
-        if self._home_phase == 0 and (self.lock_state == LOCKING or self.lock_state == UNLOCKING):
-            self.stalls += 1
-            self._raise(F_STALL)
-            self._fault()
+        _raise_s(self._s, bit)
 
     def _fault(self):
-        # whatever went wrong, steps may have been lost: home before the next move
-        self.homed = False
-        self._home_phase = 0
-        if self.lock_state != LOCK_FAULT:
-            self.lock_state = LOCK_FAULT
-            self.lock_faults += 1
+        fault_plain(self._s)
 
     # ------------------------------------------------------------------ tick API
     def poll(self):
         """One datagram: read RAMP_STAT and DRV_STATUS alternately (each reply carries the other
-        one's data, FS §2), then step the lock state machine.  Returns .lock_state.  While
-        re-referencing after homing it writes instead (2 datagrams, then 1)."""
-        hp = self._home_phase
-        if hp >= 2:
-            return self._poll_homing(hp)
-        # the read datagram (as _xfer(nxt, 0), written out), then its reply decoded unless it
-        # is the quiet reply already decoded for that register (see __init__)
-        nxt = self._next_read
-        r = self._r
-        cs = self._cs
-        cs(0)
-        if nxt == RAMP_STAT:
-            self._next_read = DRV_STATUS
-            self._xfer_spi(self._w_rs, r)
-        else:
-            self._next_read = RAMP_STAT
-            self._xfer_spi(self._w_ds, r)
-        cs(1)
-        self.transfers = (self.transfers + 1) & 0x3FFFFFFF
-        answered = self._pending
-        self._pending = nxt
-        if answered == RAMP_STAT:
-            if self.flags == self._qf_rs and r == self._q_rs:
-                self.status = r[0]
-            elif self._decode(answered):
-                self._q_rs[:] = r
-                self._qf_rs = self.flags
-            else:
-                self._qf_rs = -1       # (a bad reply also changes what the other one means)
-                self._qf_ds = -1
-        elif answered == DRV_STATUS:
-            if self.flags == self._qf_ds and r == self._q_ds:
-                self.status = r[0]
-            elif self._decode(answered):
-                self._q_ds[:] = r
-                self._qf_ds = self.flags
-            else:
-                self._qf_rs = -1
-                self._qf_ds = -1
-        else:
-            self._qf_rs = -1
-            self._qf_ds = -1
-            self._decode(answered)
-        ls = self.lock_state
-        if self.flags & _LOSS_OF_CONTROL:
-            # Driver off, shorted or silent: the tang position can no longer be vouched for.
-            self._fault()
-            return self.lock_state
-        if ls & 1:                     # LOCKING or UNLOCKING (the odd states, checked below)
-            m = self.move_ms + 1
-            self.move_ms = m
-            if self._settle > 0:
-                self._settle -= 1
-            elif (self.status & ST_POSITION_REACHED) and self._bad_run == 0:
-                if self._home_phase == 1:
-                    # travelled the whole way without meeting the stop: no reference
-                    self._raise(F_HOME_FAILED)
-                    self._fault()
-                    return self.lock_state
-                ls = LOCKED if ls == LOCKING else UNLOCKED
-                self.lock_state = ls
-                self.last_move_ms = m
-                return ls
-            limit = self.timeout_ms
-            if self._home_phase == 1:
-                limit = limit + limit
-            if m > limit:
-                self.timeouts += 1
-                self._raise(F_LOCK_TIMEOUT)
-                self._fault()
-                return self.lock_state
-        return ls
+        one's data, FS §2), then step the lock state machine (stp_poll).  Returns .lock_state.
+        While re-referencing after homing it writes instead (2 datagrams, then 1)."""
+        r = self._poll(self._s, self._r, self._bus, self._q)
+        if r == R_HOMING:
+            return self._poll_homing(self._s[S_HOME])
+        return r
 
     def _poll_homing(self, hp):
         """poll() while re-referencing after homing (_home_phase 2, 3): writes, no read."""
+        s = self._s
         if hp == 2:
             # at the end stop (the ramp is held by the sg stop event): define XACTUAL there and
             # aim at the real target
             self._xfer(_WRITE | XACTUAL, self.stop_pos)
             self._xfer(_WRITE | XTARGET, self._final)
-            self._home_phase = 3
-            return self.lock_state
+            s[S_HOME] = 3
+            return s[S_LOCK]
         if hp == 3:
             self._xfer(_WRITE | RAMP_STAT, RS_EVENT_STOP_SG)   # release the stop: move on
-            self.ramp_stat &= ~RS_EVENT_STOP_SG
-            self._home_phase = 0
-            self.homed = True
+            s[S_RAMP] &= ~RS_EVENT_STOP_SG
+            s[S_HOME] = 0
+            s[S_HOMED] = 1
             self.homings += 1
-            self.move_ms = 0
-            self._settle = _SETTLE
-        return self.lock_state
+            s[S_MOVE] = 0
+            s[S_SETTLE] = _SETTLE
+        return s[S_LOCK]
 
     def lock(self):
         """Go to the lock position (no flexion, seed §2.4).  One datagram unless already there."""
-        if self.lock_state == LOCKED or self.lock_state == LOCKING:
+        ls = self._s[S_LOCK]
+        if ls == LOCKED or ls == LOCKING:
             return
         self._go(self.lock_pos, LOCKING)
 
     def unlock(self):
         """Go to the unlock position (knee free).  One datagram unless already there."""
-        if self.lock_state == UNLOCKED or self.lock_state == UNLOCKING:
+        ls = self._s[S_LOCK]
+        if ls == UNLOCKED or ls == UNLOCKING:
             return
         self._go(self.unlock_pos, UNLOCKING)
 
     def _go(self, target, state):
-        if self.flags & F_DRIVER_ERROR:
+        s = self._s
+        if s[S_FLAGS] & F_DRIVER_ERROR:
             # GSTAT drv_err is latched (FS §4): read and write back ones so a cleared condition
             # (cooled down) stops reporting; a persisting one sets it again.
             self._xfer(GSTAT, 0)
             self._xfer(_WRITE | GSTAT, 0x02)
-            self.flags &= ~F_DRIVER_ERROR
-        if self.lock_state == LOCK_FAULT and (self.ramp_stat & RS_EVENT_STOP_SG):
+            s[S_FLAGS] &= ~F_DRIVER_ERROR
+        if s[S_LOCK] == LOCK_FAULT and (s[S_RAMP] & RS_EVENT_STOP_SG):
             # release a stallGuard stop before retrying (write-1-to-clear; FS §4/§6 ⚠)
             self._xfer(_WRITE | RAMP_STAT, RS_EVENT_STOP_SG)
-            self.ramp_stat &= ~RS_EVENT_STOP_SG
-        self.flags &= ~(F_STALL | F_LOCK_TIMEOUT | F_HOME_FAILED)
-        if self.homed:
+            s[S_RAMP] &= ~RS_EVENT_STOP_SG
+        s[S_FLAGS] &= ~(F_STALL | F_LOCK_TIMEOUT | F_HOME_FAILED)
+        if s[S_HOMED]:
             self._xfer(_WRITE | XTARGET, target)
         else:
             # home first: run into the end stop with sg_stop armed (SW_MODE bit 10)
             self._final = target
-            self._home_phase = 1
+            s[S_HOME] = 1
             self._xfer(_WRITE | XTARGET, self._home_target)
-        self.lock_state = state
-        self.move_ms = 0
-        self._settle = _SETTLE
+        s[S_LOCK] = state
+        s[S_MOVE] = 0
+        s[S_SETTLE] = _SETTLE
 
     def clear_seen(self):
-        self.flags_seen = self.flags
+        s = self._s
+        s[S_SEEN] = s[S_FLAGS]
 
     # ------------------------------------------------------------------ background API
     def write_reg(self, addr, value):
@@ -463,11 +540,12 @@ class TMC5130:
         self._cs(0)
         self._xfer_spi(w, self._r)
         self._cs(1)
-        self.transfers = (self.transfers + 1) & 0x3FFFFFFF
-        self._qf_rs = -1
-        self._qf_ds = -1
-        self._decode(self._pending)
-        self._pending = _PENDING_NONE
+        s = self._s
+        s[S_XFERS] = (s[S_XFERS] + 1) & 0x3FFFFFFF
+        s[S_QF_RS] = -1
+        s[S_QF_DS] = -1
+        decode_plain(s, self._r, s[S_PENDING])
+        s[S_PENDING] = _PENDING_NONE
 
     def read_reg(self, addr):
         """Read a register (background): two datagrams (FS §2); returns the unsigned 32-bit value
@@ -475,7 +553,7 @@ class TMC5130:
         self._xfer(addr, 0)
         self._xfer(addr, 0)
         r = self._r
-        if self._bad_run:
+        if self._s[S_BAD_RUN]:
             return -1
         return (r[1] << 24) | (r[2] << 16) | (r[3] << 8) | r[4]
 
@@ -484,7 +562,8 @@ class TMC5130:
         positioning mode, XACTUAL := unlock position.  Unless `homed` says the tang is known to
         be at the unlock position, it then starts homing against the tang's end stop followed by
         the move to the unlock position (lock_state UNLOCKING until poll() confirms UNLOCKED).  Returns True on success; on failure sets F_INIT_FAILED and LOCK_FAULT."""
-        self._bad_run = 0
+        s = self._s
+        s[S_BAD_RUN] = 0
         self.read_reg(GSTAT)                 # FS §10: read GSTAT once to clear reset_flag
         self.write_reg(GSTAT, 0x07)          # FS §4 ⚠: some parts are write-1-to-clear
         self.write_reg(GCONF, GCONF_VALUE)
@@ -509,21 +588,21 @@ class TMC5130:
         io = self.read_reg(IOIN)
         self.version = (io >> 24) & 0xFF if io >= 0 else 0
         self.read_reg(GSTAT)                 # a reset during bring-up would show here
-        self._next_read = RAMP_STAT
-        self.move_ms = 0
+        s[S_NEXT] = RAMP_STAT
+        s[S_MOVE] = 0
         if chop != CHOPCONF_VALUE:
             self._raise(F_INIT_FAILED)
             self._fault()
             return False
-        self.flags &= ~(F_INIT_FAILED | F_STALL | F_LOCK_TIMEOUT | F_RESET | F_HOME_FAILED)
-        self._home_phase = 0
-        self.homed = homed
-        self.flags_seen = self.flags         # the power-up reset_flag is expected: start afresh
+        s[S_FLAGS] &= ~(F_INIT_FAILED | F_STALL | F_LOCK_TIMEOUT | F_RESET | F_HOME_FAILED)
+        s[S_HOME] = 0
+        s[S_HOMED] = 1 if homed else 0
+        s[S_SEEN] = s[S_FLAGS]               # the power-up reset_flag is expected: start afresh
         if homed:
-            self.lock_state = UNLOCKED
+            s[S_LOCK] = UNLOCKED
         else:
             # where the tang is, is unknown: home now and end up unlocked (poll() finishes it)
-            self.lock_state = LOCK_FAULT
+            s[S_LOCK] = LOCK_FAULT
             self._go(self.unlock_pos, UNLOCKING)
         return True
 

@@ -1005,6 +1005,9 @@ def profile(costs):
         hw._read_fold = _wrap(acc, ix["sensors.encoders"], hw._read_fold)[3]
     for k in hw.knees:
         k.poll = _wrap(acc, ix["sensors.knees"], k.poll)[0]
+    if hasattr(hw, "_stp_poll"):
+        # 10.15: DriverHw.read calls the clutches' poll kernel itself (stepper.stp_poll)
+        hw._stp_poll = _wrap(acc, ix["sensors.knees"], hw._stp_poll)[3]
     if hw.cue is not None:
         hw.cue.tick = _wrap(acc, ix["actuators.cue"], hw.cue.tick)[0]
     # wrapper overhead: the same wrapper around an empty function

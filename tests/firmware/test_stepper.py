@@ -1,7 +1,8 @@
 # TMC5130A knee-lock driver against the byte-level stub and the fact sheet's worked datagrams
 # (shared/reference/tmc5130.md §2, §3, §9, §10).  Runs under CPython, MicroPython unix and
 # WebAssembly.  Timing of a real lock against the ramp-integrating twin: tests/host/.
-from firmware.compat import heap_lock, heap_unlock
+from firmware.compat import heap_lock, heap_unlock, HAVE_VIPER
+from firmware import kernels as K
 from firmware.drivers import stepper as S
 from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
 from hil_bench.stand_ins.chips.stub_tmc5130 import StubTMC5130
@@ -474,30 +475,17 @@ _STATE = ("lock_state", "flags", "flags_seen", "status", "ramp_stat", "drv_hi", 
           "homings")
 
 
-def test_quiet_reply_shortcut_changes_nothing():
-    # poll()'s shortcut (a quiet reply seen again with the same flags is not decoded again)
-    # against a twin that decodes every reply, on the same reply stream with lock / unlock /
-    # clear_seen / write_reg in between
-    a = S.TMC5130(_ScriptedSpi(99), _Pin())
-    b = S.TMC5130(_ScriptedSpi(99), _Pin())
+def _scripted_run(a, b, n, before_b=None, every_word=True):
+    """The same LCG script of commands and polls on drivers a and b (each on its own
+    _ScriptedSpi of the same seed, lock/unlock/clear_seen/write_reg in between); the state
+    compared after every poll (every_word: all of _s and the quiet replies too, else the
+    _STATE names).  before_b(b) runs before each of b's polls.  Returns how many
+    of a's polls took the quiet-reply shortcut."""
     for d in (a, b):
         d.init(True)
-    calls = [0, 0]
-    da = a._decode
-    db = b._decode
-
-    def count_a(x):
-        calls[0] += 1
-        return da(x)
-
-    def count_b(x):
-        calls[1] += 1
-        return db(x)
-
-    a._decode = count_a
-    b._decode = count_b
     rng = 12345
-    for i in range(20000):
+    hits = 0
+    for i in range(n):
         rng = (rng * 1103515245 + 12345) & 0x7FFFFFFF
         act = (rng >> 16) % 97
         for d in (a, b):
@@ -509,10 +497,41 @@ def test_quiet_reply_shortcut_changes_nothing():
                 d.clear_seen()
             elif act == 3:
                 d.write_reg(S.XACTUAL, 0)
-        b._qf_rs = -1                  # the twin decodes every reply
-        b._qf_ds = -1
+        if before_b is not None:
+            before_b(b)
+        sa = a._s
+        qf = S.S_QF_RS if sa[S.S_PENDING] == S.RAMP_STAT else S.S_QF_DS
+        hits += sa[qf] == sa[S.S_FLAGS]
         a.poll()
         b.poll()
         for name in _STATE:
             assert getattr(a, name) == getattr(b, name), (i, name)
-    assert calls[0] < calls[1] - 2000, calls       # the shortcut was taken often
+        if every_word:
+            assert list(a._s) == list(b._s) and a._q == b._q, i
+    return hits
+
+
+def test_quiet_reply_shortcut_changes_nothing():
+    # the quiet-reply shortcut of poll() against a driver that decodes every reply (its
+    # shortcut flags forgotten before each poll), over a long pseudo-random mix of replies and
+    # commands
+    a = S.TMC5130(_ScriptedSpi(99), _Pin())
+    b = S.TMC5130(_ScriptedSpi(99), _Pin())
+
+    def forget(d):
+        d._s[S.S_QF_RS] = -1           # the twin decodes every reply
+        d._s[S.S_QF_DS] = -1
+
+    hits = _scripted_run(a, b, 20000, forget, every_word=False)
+    assert hits > 2000, hits                        # the shortcut was taken often
+
+
+def test_poll_kernel_equals_twin():
+    # stepper.stp_poll (the viper kernel where the runtime has one) against poll_plain on the
+    # same script: every state word, the quiet replies and the bus traffic
+    a = S.TMC5130(_ScriptedSpi(7), _Pin())
+    b = S.TMC5130(_ScriptedSpi(7), _Pin())
+    assert (S.stp_poll is K.stp_poll) == HAVE_VIPER
+    b._poll = S.poll_plain
+    hits = _scripted_run(a, b, 20000)
+    assert hits > 2000, hits
