@@ -1518,20 +1518,17 @@ def kernels_equal():
     if K.gate_eval is not None:
         # 10.15: the knee gate's kinematics, kernel against twin and the old evaluate()
         try:
-            from tests.firmware import test_kernels as TK
+            from tests.firmware import gate_cases
         except ImportError:
-            import test_kernels as TK
-        from firmware.control import knee_gate as G
-        n = bad = 0
-        for meas, g in TK.gate_cases(1500):
-            want, up = TK._gate_reference(meas, g)
-            ka = array("i", [-9] * G.K_WORDS)
-            kb = array("i", [-9] * G.K_WORDS)
-            if (G.gate_eval_plain(meas, g, ka, G._SIN) != up or K.gate_eval(meas, g, kb, G._SIN) != up
-                    or list(ka[:G.K_SCRATCH]) != want or list(kb[:G.K_SCRATCH]) != want):
-                bad += 1
-            n += 1
-        out["gate_eval"] = [n, bad]
+            import gate_cases
+        out["gate_eval"] = list(gate_cases.compare(1500, 11, K.gate_eval))
+    if K.stp_poll is not None:
+        # 10.15: the clutch poll, kernel against twin on test_stepper's scripted replies
+        try:
+            from tests.firmware import stp_cases
+        except ImportError:
+            import stp_cases
+        out["stp_poll"] = list(stp_cases.compare(6000, 7))
     return out
 
 

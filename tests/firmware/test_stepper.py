@@ -3,6 +3,10 @@
 # WebAssembly.  Timing of a real lock against the ramp-integrating twin: tests/host/.
 from firmware.compat import heap_lock, heap_unlock, HAVE_VIPER
 from firmware import kernels as K
+try:
+    from tests.firmware import stp_cases as C
+except ImportError:      # the emulated boards import the case modules from their own folder
+    import stp_cases as C
 from firmware.drivers import stepper as S
 from hil_bench.stand_ins.chips.fakebus import FakePin, FakeSPI
 from hil_bench.stand_ins.chips.stub_tmc5130 import StubTMC5130
@@ -442,96 +446,30 @@ def test_homing_allocation_free():
     assert drv.homed and drv.homings == 1 and drv.lock_state == S.UNLOCKED
 
 
-class _ScriptedSpi:
-    """write_readinto answers from a reply pool chosen by an LCG (both drivers see the same)."""
-
-    POOL = (
-        b"\x28\x00\x00\x06\x00", b"\x28\x80\x0a\x00\x00", b"\x28\x00\x00\x06\x00",
-        b"\x28\x80\x0a\x00\x00", b"\x08\x00\x00\x04\x00", b"\x28\x84\x0a\x01\x23",
-        b"\x2a\x80\x0a\x00\x00", b"\x29\x00\x00\x06\x00", b"\x28\x00\x00\x06\x40",
-        b"\x28\x81\x0a\x00\x10", b"\xff\xff\xff\xff\xff", b"\x00\x00\x00\x00\x00",
-        b"\x28\x82\x0a\x00\x00", b"\x20\x00\x00\x02\x00", b"\x28\x90\x0a\x00\x00",
-    )
-
-    def __init__(self, seed):
-        self.s = seed
-
-    def write_readinto(self, w, r):
-        self.s = (self.s * 1103515245 + 12345) & 0x7FFFFFFF
-        k = (self.s >> 16) % 40
-        src = self.POOL[k] if k < len(self.POOL) else self.POOL[k & 3]   # mostly quiet
-        for i in range(5):
-            r[i] = src[i]
-
-
-class _Pin:
-    def value(self, v=None):
-        return 1
-
-
 _STATE = ("lock_state", "flags", "flags_seen", "status", "ramp_stat", "drv_hi", "cs_actual",
           "sg_result", "_bad_run", "bad_replies", "stalls", "timeouts", "lock_faults", "homed",
           "_home_phase", "move_ms", "last_move_ms", "transfers", "_pending", "_next_read",
           "homings")
 
 
-def _scripted_run(a, b, n, before_b=None, every_word=True):
-    """The same LCG script of commands and polls on drivers a and b (each on its own
-    _ScriptedSpi of the same seed, lock/unlock/clear_seen/write_reg in between); the state
-    compared after every poll (every_word: all of _s and the quiet replies too, else the
-    _STATE names).  before_b(b) runs before each of b's polls.  Returns how many
-    of a's polls took the quiet-reply shortcut."""
-    for d in (a, b):
-        d.init(True)
-    rng = 12345
-    hits = 0
-    for i in range(n):
-        rng = (rng * 1103515245 + 12345) & 0x7FFFFFFF
-        act = (rng >> 16) % 97
-        for d in (a, b):
-            if act == 0:
-                d.lock()
-            elif act == 1:
-                d.unlock()
-            elif act == 2:
-                d.clear_seen()
-            elif act == 3:
-                d.write_reg(S.XACTUAL, 0)
-        if before_b is not None:
-            before_b(b)
-        sa = a._s
-        qf = S.S_QF_RS if sa[S.S_PENDING] == S.RAMP_STAT else S.S_QF_DS
-        hits += sa[qf] == sa[S.S_FLAGS]
-        a.poll()
-        b.poll()
-        for name in _STATE:
-            assert getattr(a, name) == getattr(b, name), (i, name)
-        if every_word:
-            assert list(a._s) == list(b._s) and a._q == b._q, i
-    return hits
-
-
 def test_quiet_reply_shortcut_changes_nothing():
     # the quiet-reply shortcut of poll() against a driver that decodes every reply (its
     # shortcut flags forgotten before each poll), over a long pseudo-random mix of replies and
     # commands
-    a = S.TMC5130(_ScriptedSpi(99), _Pin())
-    b = S.TMC5130(_ScriptedSpi(99), _Pin())
+    a = S.TMC5130(C.ScriptedSpi(99), C.Pin())
+    b = S.TMC5130(C.ScriptedSpi(99), C.Pin())
 
     def forget(d):
         d._s[S.S_QF_RS] = -1           # the twin decodes every reply
         d._s[S.S_QF_DS] = -1
 
-    hits = _scripted_run(a, b, 20000, forget, every_word=False)
+    bad, hits = C.run(a, b, 20000, forget, names=_STATE)
     assert hits > 2000, hits                        # the shortcut was taken often
 
 
 def test_poll_kernel_equals_twin():
     # stepper.stp_poll (the viper kernel where the runtime has one) against poll_plain on the
     # same script: every state word, the quiet replies and the bus traffic
-    a = S.TMC5130(_ScriptedSpi(7), _Pin())
-    b = S.TMC5130(_ScriptedSpi(7), _Pin())
     assert (S.stp_poll is K.stp_poll) == HAVE_VIPER
-    b._poll = S.poll_plain
-    hits = _scripted_run(a, b, 20000)
-    assert hits > 2000, hits
+    n, bad, hits = C.compare(20000, 7)
+    assert bad == 0 and hits > 2000, (bad, hits)
