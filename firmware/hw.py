@@ -98,6 +98,8 @@ _FB_CUE_STATE_ACTIVE = const(3)
 _FB_CUE_STATE_STATIC = const(4)
 _IMU_F_NOT_READY = const(1)
 _IMU_F_STALE = const(8)
+_IMU_S_FLAGS = const(0)
+_IMU_S_PITCH = const(5)
 _L_M_BATTERY_PCT = const(13)
 _L_M_BATT_TEMP = const(15)
 _L_M_DRV_POS_L = const(7)
@@ -333,6 +335,8 @@ def _check_copies():
         (_FB_CUE_STATE_STATIC, FB.CUE_STATE_STATIC),
         (_IMU_F_NOT_READY, IMU.F_NOT_READY),
         (_IMU_F_STALE, IMU.F_STALE),
+        (_IMU_S_FLAGS, IMU.S_FLAGS),
+        (_IMU_S_PITCH, IMU.S_PITCH),
         (_L_M_BATTERY_PCT, L.M_BATTERY_PCT),
         (_L_M_BATT_TEMP, L.M_BATT_TEMP),
         (_L_M_DRV_POS_L, L.M_DRV_POS_L),
@@ -434,7 +438,7 @@ class DriverHw:
         self._slot = SLOT_FRAME - 1    # slot of the last tick (SLOTS); the first tick is 0
         self._hs = array("i", [0] * HS_WORDS)   # summary bits held between their slots
         self._hs[HS_IMU] = _SV_SF_IMU
-        imu.poll_ms = _HALF_FRAME      # the IMU is polled every 5 ms: its ages count ms
+        imu.set_poll_ms(_HALF_FRAME)   # the IMU is polled every 5 ms: its ages count ms
         for i in range(4):
             # DIAG frames (every DIAG_PERIOD reads) spread over different ticks, the hips'
             # in the free slot (_DIAG_STAGGER)
@@ -459,7 +463,6 @@ class DriverHw:
         # bound methods stored once: the tick must not create them
         self._drive_tick = drives.tick
         self._sd_append = sdlog.append
-        self._imu_poll = imu.poll
         self._pop = None
         self._link_tick = None
         self._ev_src = self            # whose last_event the log record takes (set_link)
@@ -489,6 +492,9 @@ class DriverHw:
             t += [k._s, k._r, k._bus, k._q]
         self._kn = tuple(t)
         self._stp_poll = STP.stp_poll
+        # the same for the IMU's poll (mpu9250.imu_poll)
+        self._ik = (imu._s, imu._r3, imu._bus, imu._rp)
+        self._imu_k = IMU.imu_poll
 
     def set_link(self, link):
         """The BLE link (a BleLink: the pilot's events, its tick, the app handler's link).
@@ -535,10 +541,15 @@ class DriverHw:
         # --- the one slot of this tick (SLOTS); the knee encoders' reads are read_fold's ---
         mask = _RF_HIPS
         if half == SLOT_IMU:
-            self._imu_poll()
-            imu = self.imu
-            meas[_L_M_PITCH] = imu.pitch_mdeg
-            imf = imu.flags
+            # the IMU's poll kernel (mpu9250.imu_poll: its poll() without the method call);
+            # below 0 it asks for the FIFO reset's writes, which poll_reset() does
+            ik = self._ik
+            ims = ik[0]
+            r = self._imu_k(ims, ik[1], ik[2], ik[3])
+            if r < 0:
+                self.imu.poll_reset(r)
+            meas[_L_M_PITCH] = ims[_IMU_S_PITCH]
+            imf = ims[_IMU_S_FLAGS]
             f = 0
             if imf & (_IMU_F_STALE | _IMU_F_NOT_READY):
                 f = _SV_SF_IMU

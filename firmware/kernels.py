@@ -1812,6 +1812,72 @@ def stp_poll(s: ptr32, r: ptr8, bus, q: ptr8) -> int:
         return s[0]
     return ls
 # ---- end i13 stp_poll ---------------------------------------------------------------------
+# ---- i13 imu_poll (docs/performance.md 10.15) ----------------------------------------------
+@micropython.viper
+def imu_poll(s: ptr32, r3: ptr8, bus, rp) -> int:
+    # firmware/drivers/mpu9250.py poll_plain step for step, no_packet_plain written out; the
+    # state words (S_*), bus = (cs, write_readinto, count command, r3, burst command, rp,
+    # dmp_pitch, quat, nd, register command, register reply) and the bits are named there
+    # (STALE_MS 50, _AGE_CAP 0x3FFFFFF, F_STALE 8, F_OVERFLOW 0x10, F_CORRUPT 0x20,
+    # F_MISALIGNED 0x40, _EVENTS 0x70, PITCH_BAD -(2**30 - 1)).  Every word is >= 0 but the
+    # pitch, which is only written.  Returns 1, 0, -1 (R_RESET_DONE) or -2 (R_RESET).
+    nopk = 0
+    if s[1] == 0:
+        nopk = 1
+    elif s[2] > 0:
+        rl = s[2] - s[3]
+        s[2] = rl
+        if rl <= 0:
+            return -1
+        nopk = 1
+    if nopk == 0:
+        cs = bus[0]
+        wr = bus[1]
+        cs(0)
+        wr(bus[2], bus[3])
+        cs(1)
+        n = ((r3[1] & 0x1F) << 8) | r3[2]
+        s[4] = n
+        if n > 512:
+            t = ptr8(bus[9])
+            t[0] = 0xBA
+            t[1] = 0
+            cs(0)
+            wr(bus[9], bus[10])
+            cs(1)
+            r2 = ptr8(bus[10])
+            if r2[1] & 0x10:
+                s[8] = s[8] + 1
+                s[0] = s[0] | 0x10
+                return -2
+        if n < 28:
+            nopk = 1
+        elif n % 28:
+            s[10] = s[10] + 1
+            s[0] = s[0] | 0x40
+            return -2
+    if nopk:
+        a = s[7]
+        if a < 0x3FFFFFF:
+            a += s[3]
+            s[7] = a
+        if a > 50:
+            s[0] = s[0] | 8
+        return 0
+    cs(0)
+    wr(bus[4], bus[5])
+    cs(1)
+    p = int(bus[6](bus[5], s[12], bus[7], bus[8]))
+    if p == -1073741823:
+        s[9] = s[9] + 1
+        s[0] = s[0] | 0x20
+        return -2
+    s[5] = p
+    s[6] = s[6] + 1
+    s[7] = 0
+    s[0] = s[0] & ~0x78
+    return 1
+# ---- end i13 imu_poll ---------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -1834,6 +1900,7 @@ can_tick = None
 dmp_pitch = None
 gate_eval = None    # 10.15
 stp_poll = None
+imu_poll = None
 
 if HAVE_VIPER:
     try:
@@ -1868,4 +1935,5 @@ if HAVE_VIPER:
     dmp_pitch = _ns["dmp_pitch"]
     gate_eval = _ns["gate_eval"]
     stp_poll = _ns["stp_poll"]
+    imu_poll = _ns["imu_poll"]
     _ns = None

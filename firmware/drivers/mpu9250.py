@@ -182,13 +182,115 @@ def load_image(path=DMP_IMAGE_PATH):
     return img
 
 
+# State words of MPU9250._s (the names in _STATE_NAMES read as attributes: imu.flags); the
+# tick's poll is one kernel call on them (kernels.imu_poll, or poll_plain below; docs/
+# performance.md 10.15).  Written only through the array (set_poll_ms() for the poll period).
+S_FLAGS = const(0)         # flags (F_*)
+S_READY = const(1)         # ready: init() done
+S_RESET_LEFT = const(2)    # ms left of a FIFO reset's wait (FS §3)
+S_POLL_MS = const(3)       # poll_ms: ms between two poll() calls
+S_FIFO_COUNT = const(4)    # fifo_count: the last FIFO count read
+S_PITCH = const(5)         # pitch_mdeg
+S_PACKETS = const(6)       # packets accepted
+S_AGE = const(7)           # age_ms: ms since the last good packet (capped)
+S_OVERFLOWS = const(8)
+S_CORRUPT = const(9)
+S_MISALIGNED = const(10)
+S_FIFO_RESETS = const(11)
+S_MOUNT = const(12)        # mount (MOUNT_*)
+S_WORDS = const(13)
+
+_STATE_NAMES = {
+    "flags": S_FLAGS, "ready": S_READY, "_reset_left": S_RESET_LEFT, "poll_ms": S_POLL_MS,
+    "fifo_count": S_FIFO_COUNT, "pitch_mdeg": S_PITCH, "packets": S_PACKETS, "age_ms": S_AGE,
+    "overflows": S_OVERFLOWS, "corrupt": S_CORRUPT, "misaligned": S_MISALIGNED,
+    "fifo_resets": S_FIFO_RESETS, "mount": S_MOUNT,
+}
+
+# poll_plain / kernels.imu_poll results below 0: what MPU9250.poll() finishes in Python
+R_RESET_DONE = const(-1)   # the FIFO reset's wait is over: _fifo_reset_finish, then no packet
+R_RESET = const(-2)        # overflow, misaligned count or corrupt packet (counted and
+                           # flagged): _fifo_reset_start, then no packet
+
+
+def no_packet_plain(s):
+    a = s[S_AGE]
+    if a < _AGE_CAP:
+        a += s[S_POLL_MS]
+        s[S_AGE] = a
+    if a > STALE_MS:
+        s[S_FLAGS] |= F_STALE
+    return 0
+
+
+def poll_plain(s, r3, bus, rp):
+    """The plain twin of kernels.imu_poll: MPU9250.poll() but its FIFO reset writes.  s =
+    MPU9250._s, r3 / rp = the FIFO count and packet reply buffers, bus = (cs.value,
+    spi.write_readinto, FIFO count command, r3, FIFO burst command, rp, dmp_pitch, quat, nd,
+    the 2-byte register command and reply buffers).  Reads at most one whole packet: 1 if a new
+    quaternion was accepted, 0 if not, or R_RESET_DONE / R_RESET (no packet either)."""
+    if not s[S_READY]:
+        return no_packet_plain(s)
+    rl = s[S_RESET_LEFT]
+    if rl > 0:
+        rl -= s[S_POLL_MS]
+        s[S_RESET_LEFT] = rl
+        if rl <= 0:
+            return R_RESET_DONE
+        return no_packet_plain(s)
+    # FIFO count
+    cs = bus[0]
+    wr = bus[1]
+    cs(0)
+    wr(bus[2], bus[3])
+    cs(1)
+    n = ((r3[1] & 0x1F) << 8) | r3[2]
+    s[S_FIFO_COUNT] = n
+    if n > (FIFO_SIZE >> 1):  # FS §6 step 2: INT_STATUS (as _rreg(), written out)
+        t = bus[9]
+        t[0] = _INT_STATUS | _READ
+        t[1] = 0
+        cs(0)
+        wr(t, bus[10])
+        cs(1)
+        if bus[10][1] & _FIFO_OFLOW_INT:
+            s[S_OVERFLOWS] += 1
+            s[S_FLAGS] |= F_OVERFLOW
+            return R_RESET
+    if n < PACKET_LEN:
+        return no_packet_plain(s)
+    if n % PACKET_LEN:
+        s[S_MISALIGNED] += 1
+        s[S_FLAGS] |= F_MISALIGNED
+        return R_RESET
+    # the burst's command bytes (address, then zeros) are set once in __init__ and never
+    # written: no per-packet loop clearing them
+    cs(0)
+    wr(bus[4], bus[5])
+    cs(1)
+    # magnitude check, remap (FS §6, §8) and the pitch: one kernel call
+    p = bus[6](bus[5], s[S_MOUNT], bus[7], bus[8])
+    if p == PITCH_BAD:
+        s[S_CORRUPT] += 1
+        s[S_FLAGS] |= F_CORRUPT
+        return R_RESET
+    s[S_PITCH] = p
+    s[S_PACKETS] += 1
+    s[S_AGE] = 0
+    s[S_FLAGS] &= ~(_EVENTS | F_STALE)
+    return 1
+
+
+# the kernel where the runtime has viper, else the twin (test_mpu9250: they agree)
+imu_poll = _K.imu_poll or poll_plain
+
+
 class MPU9250:
     def __init__(self, spi, cs, mount=MOUNT_BACK_VERTICAL, delay_ms=None):
         self._cs = cs.value
         self._wr = spi.write_readinto
         self._delay = delay_ms if delay_ms is not None else _default_delay_ms
         cs.value(1)
-        self.mount = mount
         self._t2 = bytearray(2)
         self._r2 = bytearray(2)
         self._t3 = bytearray(3)
@@ -202,22 +304,31 @@ class MPU9250:
         self._tm = bytearray(1 + DMP_CHUNK)    # memory port burst (init only)
         self._rm = bytearray(1 + DMP_CHUNK)
         self.quat = array("i", [16384, 0, 0, 0])  # body-frame w, x, y, z in Q14
-        self.pitch_mdeg = 0
-        self.age_ms = 0
-        self.flags = F_NOT_READY
-        self.ready = 0
+        st = array("i", [0] * S_WORDS)
+        self._s = st
+        st[S_FLAGS] = F_NOT_READY
+        st[S_MOUNT] = mount
         self.who_am_i = -1
-        self.packets = 0
-        self.overflows = 0
-        self.corrupt = 0
-        self.misaligned = 0
-        self.fifo_resets = 0
         self.verify_errors = 0
-        self.fifo_count = 0
-        self._reset_left = 0
         # ms between two poll() calls: the tick polls the DMP's 200 Hz FIFO in its own slot
         # every 5 ms (firmware/hw.py slot table); the ages and the reset wait count ms
-        self.poll_ms = 1
+        st[S_POLL_MS] = 1
+        # poll()'s buffers and bound methods for the kernel, in one tuple (poll_plain)
+        self._bus = (self._cs, self._wr, self._tc, self._r3, self._tp, self._rp, dmp_pitch,
+                     self.quat, self._nd, self._t2, self._r2)
+        self._poll = imu_poll
+
+    def __getattr__(self, name):
+        # Only called for names that are no instance attribute: the state words' names
+        # (_STATE_NAMES).  Not for the tick, which reads self._s itself.
+        i = _STATE_NAMES.get(name)
+        if i is None:
+            raise AttributeError(name)
+        return self._s[i]
+
+    def set_poll_ms(self, ms):
+        """ms between two poll() calls (the hardware layer's slot period; background)."""
+        self._s[S_POLL_MS] = ms
 
     # --- register access (tick-safe) -----------------------------------------------------------
     def _wreg(self, reg, val):
@@ -306,9 +417,10 @@ class MPU9250:
         `extra_writes`: optional sequence of (dmp_address, bytes) feature-key writes provisioned
         together with the image (eMD dmp_enable_feature material, not in this repository).
         """
-        self.ready = 0
-        self.flags = F_NOT_READY
-        self._reset_left = 0
+        st = self._s
+        st[S_READY] = 0
+        st[S_FLAGS] = F_NOT_READY
+        st[S_RESET_LEFT] = 0
         w = self._wreg
         w(_USER_CTRL, _I2C_IF_DIS)
         w(_PWR_MGMT_1, _H_RESET)
@@ -316,7 +428,7 @@ class MPU9250:
         w(_USER_CTRL, _I2C_IF_DIS)
         self.who_am_i = self._rreg(_WHO_AM_I)
         if self.who_am_i != WHO_AM_I_MPU9250:
-            self.flags |= F_WHOAMI
+            st[S_FLAGS] |= F_WHOAMI
             return E_WHOAMI
         w(_PWR_MGMT_1, _CLK_PLL)      # awake (SLEEP = 0): DMP memory reachable only then
         w(_PWR_MGMT_2, 0x00)          # all accel and gyro axes on
@@ -328,10 +440,10 @@ class MPU9250:
         w(_FIFO_EN, 0)
         w(_INT_ENABLE, 0)
         if dmp_image is None or len(dmp_image) != DMP_IMAGE_SIZE:
-            self.flags |= F_DMP
+            st[S_FLAGS] |= F_DMP
             return E_IMAGE
         if not self.write_mem(0, dmp_image):
-            self.flags |= F_DMP
+            st[S_FLAGS] |= F_DMP
             return E_VERIFY
         self._t3[0] = _PRGM_START_H
         self._t3[1] = DMP_START_ADDR >> 8
@@ -341,12 +453,12 @@ class MPU9250:
         self._cs(1)
         div = 200 // DMP_RATE_HZ - 1
         if not self.write_mem(_D_0_22, bytes((div >> 8, div & 0xFF))):
-            self.flags |= F_DMP
+            st[S_FLAGS] |= F_DMP
             return E_VERIFY
         if extra_writes:
             for addr, data in extra_writes:
                 if not self.write_mem(addr, data):
-                    self.flags |= F_DMP
+                    st[S_FLAGS] |= F_DMP
                     return E_VERIFY
         # mpu_set_dmp_state(1) (FS §3)
         w(_INT_ENABLE, 0)
@@ -357,9 +469,9 @@ class MPU9250:
         self._fifo_reset_start()
         self._delay(FIFO_RESET_MS)
         self._fifo_reset_finish()
-        self.ready = 1
-        self.age_ms = 0
-        self.flags = 0
+        st[S_READY] = 1
+        st[S_AGE] = 0
+        st[S_FLAGS] = 0
         return E_OK
 
     # --- FIFO reset as a non-blocking two-step sequence (tick-safe) ---------------------------
@@ -368,72 +480,33 @@ class MPU9250:
         self._wreg(_FIFO_EN, 0)
         self._wreg(_USER_CTRL, _I2C_IF_DIS)
         self._wreg(_USER_CTRL, _I2C_IF_DIS | _FIFO_RST | _DMP_RST)
-        self._reset_left = FIFO_RESET_MS
-        self.flags |= F_RESETTING
+        st = self._s
+        st[S_RESET_LEFT] = FIFO_RESET_MS
+        st[S_FLAGS] |= F_RESETTING
 
     def _fifo_reset_finish(self):
         self._wreg(_USER_CTRL, _I2C_IF_DIS | _DMP_EN | _FIFO_ENABLE)
         self._wreg(_INT_ENABLE, _DMP_INT_EN)
         self._wreg(_FIFO_EN, 0)
-        self._reset_left = 0
-        self.fifo_resets += 1
-        self.flags &= ~F_RESETTING
+        st = self._s
+        st[S_RESET_LEFT] = 0
+        st[S_FIFO_RESETS] += 1
+        st[S_FLAGS] &= ~F_RESETTING
 
     # --- tick ----------------------------------------------------------------------------------
     def poll(self):
-        """Read at most one whole packet; 1 if a new quaternion was accepted, else 0."""
-        if not self.ready:
-            return self._no_packet()
-        if self._reset_left > 0:
-            self._reset_left -= self.poll_ms
-            if self._reset_left <= 0:
-                self._fifo_reset_finish()
-            return self._no_packet()
-        # FIFO count (as _fifo_count(), written out: one method call less per poll)
-        r = self._r3
-        cs = self._cs
-        wr = self._wr
-        cs(0)
-        wr(self._tc, r)
-        cs(1)
-        n = ((r[1] & 0x1F) << 8) | r[2]
-        self.fifo_count = n
-        plen = PACKET_LEN
-        if n > (FIFO_SIZE >> 1):  # FS §6 step 2
-            if self._rreg(_INT_STATUS) & _FIFO_OFLOW_INT:
-                self.overflows += 1
-                self.flags |= F_OVERFLOW
-                self._fifo_reset_start()
-                return self._no_packet()
-        if n < plen:
-            return self._no_packet()
-        if n % plen:
-            self.misaligned += 1
-            self.flags |= F_MISALIGNED
-            self._fifo_reset_start()
-            return self._no_packet()
-        # the burst's command bytes (address, then zeros) are set once in __init__ and never
-        # written: no per-packet loop clearing them
-        r = self._rp
-        cs(0)
-        wr(self._tp, r)
-        cs(1)
-        # magnitude check, remap (FS §6, §8) and the pitch: one kernel call
-        p = dmp_pitch(r, self.mount, self.quat, self._nd)
-        if p == PITCH_BAD:
-            self.corrupt += 1
-            self.flags |= F_CORRUPT
-            self._fifo_reset_start()
-            return self._no_packet()
-        self.pitch_mdeg = p
-        self.packets += 1
-        self.age_ms = 0
-        self.flags &= ~(_EVENTS | F_STALE)
-        return 1
+        """Read at most one whole packet; 1 if a new quaternion was accepted, else 0 (one
+        imu_poll call; the FIFO reset's writes here)."""
+        r = self._poll(self._s, self._r3, self._bus, self._rp)
+        if r >= 0:
+            return r
+        return self.poll_reset(r)
 
-    def _no_packet(self):
-        if self.age_ms < _AGE_CAP:
-            self.age_ms += self.poll_ms
-        if self.age_ms > STALE_MS:
-            self.flags |= F_STALE
-        return 0
+    def poll_reset(self, r):
+        """The rest of a poll whose kernel returned r < 0 (R_RESET_DONE, R_RESET): the FIFO
+        reset's writes, then no packet."""
+        if r == R_RESET_DONE:
+            self._fifo_reset_finish()
+        else:
+            self._fifo_reset_start()
+        return no_packet_plain(self._s)

@@ -27,7 +27,7 @@ CONTENTS = (
     ("tests/firmware", False, ("perf_tick.py", "alloc_check.py", "session_digest.py", "board_boot.py",
                                "tick_digest.py", "heap_session.py", "sup_cases.py",
                                "enc_cases.py", "glue_cases.py", "gate_cases.py", "stp_cases.py",
-                               "lcg.py")),
+                               "imu_cases.py", "lcg.py")),
 )
 
 

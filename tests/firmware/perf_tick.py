@@ -424,7 +424,7 @@ def residue(costs, n=400):
     pkt = b.imu_pkt
     st._head = 0
     st._n = 0
-    imu.poll_ms = 0                    # no ageing into F_STALE while the test polls
+    imu.set_poll_ms(0)                 # no ageing into F_STALE while the test polls
 
     def push(k):
         st.push(pkt, 28)
@@ -442,10 +442,8 @@ def residue(costs, n=400):
         model = (raw * 1000 - txn * costs["imu_txn"] - nb * costs["imu_byte"]
                  - (st.pops - q0) * costs["imu_pop"]) // n
         pitch = imu.pitch_mdeg
-        wr = imu._wr
-        cs = imu._cs
-        imu._cs = c1
-        imu._wr = c2
+        bus = imu._bus                 # (10.15: the poll kernel's buses are in this tuple)
+        imu._bus = (c1, c2) + bus[2:]
         r3 = imu._r3
         r3[0] = 0
         r3[1] = 0
@@ -456,8 +454,7 @@ def residue(costs, n=400):
         p1 = imu.packets
         null = _timed_calls(imu.poll, nothing, n) * 1000 // n
         same = (imu.packets - p1 == got) and imu.pitch_mdeg == pitch
-        imu._cs = cs
-        imu._wr = wr
+        imu._bus = bus
         out["imu_poll_packet" if with_pkt else "imu_poll_empty"] = {
             "model_ns": model, "null_ns": null, "residue_ns": model - null, "same_work": same,
             "stub_txn_per_call": txn / n, "stub_bytes_per_call": nb / n,
@@ -982,7 +979,11 @@ def profile(costs):
     loop._gate = _wrap(acc, ix["knee_gate"], loop._gate)[6]
     if hw._link_tick is not None:
         hw._link_tick = _wrap(acc, ix["sensors.link_tick"], hw._link_tick)[0]
-    hw._imu_poll = _wrap(acc, ix["sensors.imu"], hw._imu_poll)[0]
+    if hasattr(hw, "_imu_poll"):
+        hw._imu_poll = _wrap(acc, ix["sensors.imu"], hw._imu_poll)[0]
+    if hasattr(hw, "_imu_k"):
+        # 10.15: DriverHw.read calls the IMU's poll kernel itself (mpu9250.imu_poll)
+        hw._imu_k = _wrap(acc, ix["sensors.imu"], hw._imu_k)[3]
     hw._drive_tick = _wrap(acc, ix["actuators.can_drives"], hw._drive_tick)[2]
     if hasattr(hw, "_sd_put"):
         # the SD store is one kernel call (sdlog.sd_put, 10.11): gather + pack + ring
@@ -1134,7 +1135,13 @@ def glue(warm=3000, m=500):
         hw._rf_tab = tuple(t)
     for k in hw.knees:
         k.poll = c0
-    hw._imu_poll = c0
+    if hasattr(hw, "_imu_poll"):
+        hw._imu_poll = c0
+    if hasattr(hw, "_imu_k"):
+        # 10.15: read() calls the clutch and IMU poll kernels itself (a Python no-op here:
+        # not native, so its call is in this figure)
+        hw._imu_k = _zero4
+        hw._stp_poll = _zero4
     if hw._link_tick is not None:
         hw._link_tick = c0
     if hw._bat_tick is not None:
@@ -1156,6 +1163,10 @@ def glue(warm=3000, m=500):
             "knee_lock_states": [k.lock_state for k in hw.knees],
             "read_ns_per_call": ticks_diff(t1, t0) * 1000 // calls - loop_ns,
             "empty_loop_ns": loop_ns}
+
+
+def _zero4(a, b, c, d):
+    return 0
 
 
 # ------------------------------------------------------------------ background, heap
@@ -1529,6 +1540,13 @@ def kernels_equal():
         except ImportError:
             import stp_cases
         out["stp_poll"] = list(stp_cases.compare(6000, 7))
+    if K.imu_poll is not None:
+        # 10.15: the IMU poll, kernel against twin on a scripted FIFO
+        try:
+            from tests.firmware import imu_cases
+        except ImportError:
+            import imu_cases
+        out["imu_poll"] = list(imu_cases.compare(6000, 3))
     return out
 
 

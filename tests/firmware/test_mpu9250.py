@@ -259,3 +259,18 @@ def test_poll_allocation_free():
     assert res[0] > 40
     assert imu.corrupt == 1 and imu.overflows == 1
     assert abs(imu.pitch_mdeg - 20000) <= 10
+
+
+def test_poll_kernel_equals_twin():
+    # mpu9250.imu_poll (the viper kernel where the runtime has one) against poll_plain on the
+    # same scripted FIFO (docs/performance.md 10.15)
+    from firmware import kernels as K
+    from firmware.compat import HAVE_VIPER
+    try:
+        from tests.firmware import imu_cases as C
+    except ImportError:      # the emulated boards import the case modules from their own folder
+        import imu_cases as C
+
+    assert (M.imu_poll is K.imu_poll) == HAVE_VIPER
+    n, bad, packets = C.compare(6000, 3)
+    assert bad == 0 and packets > 200, (bad, packets)
