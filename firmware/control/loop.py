@@ -70,6 +70,17 @@ LF_OVERRUN = const(0x1000)  # = supervisor.T_OVERRUN
 
 _OVERRUN_US = const(1000)
 
+# firmware/control/fsm.py's states the tick tests, as local consts (a module attribute costs two
+# dictionary lookups per use); checked against fsm below
+_FIRST_STEP = const(7)
+_STATIC_SPLIT_STANCE = const(8)
+_SINGLE_STANCE = const(9)
+_DOUBLE_STANCE = const(10)
+_FAULT = const(12)
+if ((_FIRST_STEP, _STATIC_SPLIT_STANCE, _SINGLE_STANCE, _DOUBLE_STANCE, _FAULT)
+        != (F.FIRST_STEP, F.STATIC_SPLIT_STANCE, F.SINGLE_STANCE, F.DOUBLE_STANCE, F.FAULT)):
+    raise ImportError("loop: a local copy of an FSM state is out of date")
+
 # firmware/control/controller.py IO_* (the controller's io buffer), as local consts: a module
 # attribute costs two dictionary lookups per use; test_slots checks that they match
 _IO_LEG = const(0)
@@ -298,6 +309,11 @@ class Loop:
                 self._back_held = 1
             elif ev == EV_BACK_RELEASE:
                 self._back_held = 0
+            # the supervisor's copies (its pilot-side reset), set here where they change rather
+            # than copied every tick
+            sup = self.sup
+            sup.back_held = self._back_held
+            sup.fwd_held = self._fwd_held
             ev = self._hw_pop()
 
         # 2. a staged parameter set takes over here, whole, if the FSM says this is its
@@ -336,17 +352,17 @@ class Loop:
         # fault -> FAULT now; stop -> finish the step (no continuous walking, stop request);
         # block_walk -> no new first step / single stance.
         sup = self.sup
-        sup.back_held = self._back_held
-        sup.fwd_held = self._fwd_held
         fault = self._sup_pre(meas, out, fsm)
         self.fault_bits = sup.trips
         fwd_held = self._fwd_held
         if sup.stop:
             fwd_held = 0
             s = fsm.state
-            if s == F.FIRST_STEP or s == F.SINGLE_STANCE or s == F.DOUBLE_STANCE:
+            if s == _FIRST_STEP or s == _SINGLE_STANCE or s == _DOUBLE_STANCE:
                 fsm.stop_request = 1
-        fwd_edge = self._sup_gate(fwd_edge, fsm.state)
+        if fwd_edge:
+            # (gate_forward passes a 0 edge on unchanged and does nothing else: no call then)
+            fwd_edge = self._sup_gate(fwd_edge, fsm.state)
         if (fsm.releasing or fsm.starting) and (sup.block_walk or sup.stop):
             # a walk that is letting its back knee go (fsm.py) and that the supervisor would now
             # refuse: it does not start, and the knee locks again
@@ -356,20 +372,20 @@ class Loop:
         # 4. FSM step (button events, trajectory end, knee lock confirmation, faults)
         fsm.knee_locked = meas[M_KNEE_LOCKED] & 3   # (fsm.set_knee_feedback, written out)
         s = fsm.state
-        if s == F.DOUBLE_STANCE or s == F.SINGLE_STANCE:
+        if s == _DOUBLE_STANCE or s == _SINGLE_STANCE:
             late = fsm.t_ms + 1 - fsm.plan.duration_ms[s]
             if late >= 0 and late % FEET_EVERY_MS == 0:
                 # the step's end is due: which feet are in the air (fsm.LIFT_WAIT_MS); while
                 # the FSM waits, again every FEET_EVERY_MS (the knee encoders run at 200 Hz)
                 fsm.foot_up = self.gate.feet_up(meas, fsm.plan)
-        elif s == F.STATIC_SPLIT_STANCE and (fwd_edge or (fsm.starting
+        elif s == _STATIC_SPLIT_STANCE and (fwd_edge or (fsm.starting
                                                           and fsm.starting % FEET_EVERY_MS == 0)):
             # a walk-on press waits for evidence that the back leg is unloaded: its foot up, or
             # the lever rule's share (fsm.START_WAIT_MS; knee_gate.legs_unloaded)
             fsm.foot_up = self.gate.legs_unloaded(meas, fsm.plan)
         self._fsm_step(fwd_edge, back_edge, fwd_held, fault)
         state = fsm.state
-        if state == F.FAULT and fsm.changed:
+        if state == _FAULT and fsm.changed:
             # controlled stop: hold the last reference (out still holds it), knees locked
             self._sup_hold(out, meas)
             self._blend_ms = 0
@@ -383,33 +399,39 @@ class Loop:
         pd = self._pd_io
         traj = plan.traj
         walk_on = fsm.starting
+        # (what both legs use, loaded once)
+        kp_t = plan.kp
+        kd_t = plan.kd
+        sample = self._sample
+        torque = self._torque
+        toff = sup.torque_off
         for leg in range(2):
             role = 0 if leg == swing else 1
             k = state * 2 + role
             n = traj[k * 2 + 1]
-            if state == F.FAULT:
+            if state == _FAULT:
                 ref[0] = sup.hold_ref[leg]
                 ref[1] = 0
-                kd = plan.kd[k]
+                kd = kd_t[k]
             elif n:
                 ref[0] = t
-                self._sample(plan.coef, traj[k * 2], n, ref)
-                kd = plan.kd[k]
+                sample(plan.coef, traj[k * 2], n, ref)
+                kd = kd_t[k]
             else:
                 ref[0] = plan.setpoint[k]
                 if self._blend_t < self._blend_ms:
                     ref[0] = self._blend(leg, ref[0])
                 ref[1] = 0
                 kd = 0
-            kp = plan.kp[k]
+            kp = kp_t[k]
             if walk_on:
                 # a walk-on press waits for the back foot (fsm.START_WAIT_MS): the set point is
                 # the end of a double stance, and the double stance's gains carry the weight onto
                 # the front leg there (the static hold's loose P lets the pilot rest on the back
                 # leg).  Static split roles: swing = back leg = double stance's stance role.
-                g = F.DOUBLE_STANCE * 2 + 1 - role
-                kp = plan.kp[g]
-                kd = plan.kd[g]
+                g = _DOUBLE_STANCE * 2 + 1 - role
+                kp = kp_t[g]
+                kd = kd_t[g]
             pd[_IO_LEG] = leg
             pd[_IO_KP] = kp
             pd[_IO_KD] = kd
@@ -417,8 +439,8 @@ class Loop:
             pd[_IO_VREF] = ref[1]
             pd[_IO_MEAS] = meas[M_HIP_L + leg]
             pd[_IO_VMEAS] = meas[M_HIP_VEL_L + leg]
-            tau = self._torque(pd, self._ctl_te, self._ctl_tl, self._ctl_last)
-            if (sup.torque_off >> leg) & 1:
+            tau = torque(pd, self._ctl_te, self._ctl_tl, self._ctl_last)
+            if (toff >> leg) & 1:
                 tau = 0             # no drive, or no trustworthy hip angle: nothing to command
             out[O_TAU_L + leg] = tau
             out[O_REF_L + leg] = ref[0]
