@@ -173,8 +173,6 @@ _SV_SF_KNEE_LOCK_L = const(0x2000)
 _SV_SF_KNEE_WARN = const(0x20000)
 _SV_SF_LOG = const(0x40000)
 _SV_SF_PILOT = const(0x80000)
-_SV_WARN_SHIFT = const(15)     # supervisor faults_word(): the record's faults field (log())
-_SV_FIRST_SHIFT = const(26)
 
 
 # The log record's fields copied from meas[] and out[] (record index, source index), as bytes;
@@ -410,8 +408,6 @@ def _check_copies():
         (_SV_SF_KNEE_WARN, SV.SF_KNEE_WARN),
         (_SV_SF_LOG, SV.SF_LOG),
         (_SV_SF_PILOT, SV.SF_PILOT),
-        (_SV_WARN_SHIFT, SV.WARN_SHIFT),
-        (_SV_FIRST_SHIFT, SV.FIRST_SHIFT),
     ):
         if copy != orig:
             raise ImportError("hw: a local constant copy is out of date")
@@ -709,10 +705,8 @@ class DriverHw:
         r[_SD_I_EVENT] = e
         if e:
             es.last_event = 0
-        # supervisor faults_word() written out (docs/safety.md "Log word"): no call per tick
-        sup = loop.sup
-        r[_SD_I_FAULTS] = (sup.trips | (sup.warn_seen << _SV_WARN_SHIFT)
-                           | (sup.first_code << _SV_FIRST_SHIFT))
+        # supervisor faults_word() (docs/safety.md "Log word"), which it keeps in log_word
+        r[_SD_I_FAULTS] = loop.sup.log_word
         r[_SD_I_PARAM_SEQ] = loop.running_seq
         # the 17 measurement and output fields gathered from meas[] / out[] and the record
         # stored in the SD ring (its block opened and closed there): one kernel call.  0: a

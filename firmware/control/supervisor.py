@@ -654,6 +654,9 @@ class Supervisor:
         self.cue = 0               # one-shot cue for this tick's actuate()
         self.ticks = 0
         self.first_code = 0        # T index + 1 of the first trip since the last reset
+        # faults_word(), kept where trips, warn_seen or first_code change (the log record takes
+        # it every tick: one attribute instead of three and the shifts)
+        self.log_word = 0
         self.first_tick = -1
         self.first_state = -1
         self.first_leg = -1
@@ -700,6 +703,7 @@ class Supervisor:
         self._s[_S_NOTE] = self.params_note
         if bad:
             self.warn_seen |= W_PARAMS
+            self.log_word = self.faults_word()
             self.cue = _CUE_REJECTED
         return bad
 
@@ -767,6 +771,7 @@ class Supervisor:
                 self.first_value = value
                 self.cue = _CUE_FAULT
             self.trips |= live
+            self.log_word = self.faults_word()
             self.trip_count += 1
 
     def gate_forward(self, fwd_edge, state):
@@ -830,6 +835,7 @@ class Supervisor:
             self.live = s[_S_LIVE]
             self.warn = s[_S_WARN]
             self.warn_seen |= s[_S_SEEN]
+            self.log_word = self.faults_word()
             self.fault = s[_S_FAULT]
             self.stop = s[_S_STOP]
             self.block_walk = s[_S_BLOCK]
@@ -845,6 +851,7 @@ class Supervisor:
         self.trips = 0
         self.warn_seen = 0
         self.first_code = 0
+        self.log_word = 0
         self.first_tick = -1
         self.first_state = -1
         self.first_leg = -1

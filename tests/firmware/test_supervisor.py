@@ -460,6 +460,7 @@ def test_faults_word_layout():
     assert (w >> 15) & 0x7FF == S.W_PILOT
     assert (w >> 26) == 5, "T_DRIVE_LINK is trip index 4: code 5"
     assert 0 <= w < (1 << 30)
+    assert sup.log_word == w               # the copy the log record takes (10.15)
     # everything set still fits the record's 30 bits
     sup.trips = 0x7FFF
     sup.warn_seen = 0x7FF
