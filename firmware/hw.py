@@ -213,7 +213,7 @@ _LOG_MAP = _LOG_FROM_MEAS + bytes([_LOG_FROM_OUT[i] | (0x80 if i & 1 else 0)
 
 
 # Summary bits held between their slots (each group's verdict from its last slot), words of
-# DriverHw._hs: drive_fold ORs them into the tick's flags together with the drives' bits.
+# DriverHw._hs: drive_fold_plain ORs them into the tick's flags together with the drives' bits.
 HS_IMU = const(0)            # SF_IMU | SF_IMU_EVENT from the last IMU slot
 HS_SLOW = const(1)           # SF_LOG | SF_PILOT | SF_BATT_* from the last slow slot
 HS_KENC_SF = const(2)        # SF_KNEE_ENC_L / _R from each knee encoder's last slot
@@ -228,7 +228,8 @@ _RF_FOLD = const(4)          # shift from a read bit to its fold bit
 
 
 def drive_fold_plain(meas, st, hs, dflags):
-    """The plain twin of kernels.drive_fold, the tick's every-tick glue in one call: the drive
+    """read_fold_plain's last step (kernels.read_fold has it written out; the kernel of its
+    own went in 10.15, unused since 10.13), the tick's every-tick glue: the drive
     feedback (CanMaster._st: velocity, position, torque of both drives) into meas[], and the
     summary bits: the held words hs[HS_*], bus-off and the CAN warnings from the master's
     flags `dflags`, and per drive link (CAN.SUM_LINK leg flags, a power state other than

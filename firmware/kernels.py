@@ -1068,35 +1068,6 @@ def sd_put(ring: ptr8, t: ptr32, rec: ptr32, src) -> int:
     t[0] = b
     return 2
 # ---- end i13log ---------------------------------------------------------------------------
-# ---- i13glue: DriverHw.read glue (docs/performance.md 10.10) ------------------------------
-@micropython.viper
-def drive_fold(meas: ptr32, st: ptr32, hs: ptr32, dflags: int) -> int:
-    # firmware/hw.py drive_fold_plain step for step: the drive feedback from CanMaster._st
-    # (S_VEL 10, S_POS 8, S_TQ 4; two words each) into meas[] (M_HIP_VEL_L 5, M_DRV_POS_L 7,
-    # M_DRV_TQ_L 9; bit copies, sign does not matter), the held summary words hs[0..1] and the
-    # drives' summary bits.  The words tested (leg flags, power state 0..8, TPDO age saturated
-    # at 2**30 - 1) are >= 0, so ptr32's zero- or sign-extension gives the same value.
-    meas[5] = st[10]
-    meas[6] = st[11]
-    meas[7] = st[8]
-    meas[8] = st[9]
-    meas[9] = st[4]
-    meas[10] = st[5]
-    f = hs[0] | hs[1]
-    if dflags & 0x0001:                  # CAN F_BUS_OFF
-        f |= 0x0800                      # SF_BUS_OFF
-    if dflags & 0x2000A:                 # CAN.SUM_WARN
-        f |= 0x1000                      # SF_CAN_WARN
-    leg = 0
-    while leg < 2:
-        lf = st[16 + leg]                # S_LF
-        if (lf & 0x0404) != 0 or st[2 + leg] != 4 or st[12 + leg] > 5:   # SUM_LINK, S_PS, S_AGE
-            f |= 0x0080 << leg           # SF_DRIVE_LINK_L / _R
-        if (lf & 0x0210) != 0:           # CAN.SUM_FAULT
-            f |= 0x0200 << leg           # SF_DRIVE_FAULT_L / _R
-        leg += 1
-    return f
-# ---- end i13glue -----------------------------------------------------------------------
 # ---- i13: read_fold, the encoders and the summary bits of DriverHw.read (10.13) ---------
 @micropython.viper
 def read_fold(meas: ptr32, tab, mask: int, hs: ptr32) -> int:
@@ -1108,8 +1079,8 @@ def read_fold(meas: ptr32, tab, mask: int, hs: ptr32) -> int:
     # returns -1 - i (R_FULL, no frame sent) or -5 - i (R_BAD_WORD, the word in rx): Python
     # finishes that read and calls again without the bits <= i.  Then the fold: angles into
     # meas[0..3] (M_HIP_L.. M_KNEE_R), the encoder summary bits (hips SF_HIP_ENC_*, knees held
-    # in hs[2] = HS_KENC_SF, their events in hs[3] = HS_KENC_EV, SF_ENC_EVENT), and drive_fold
-    # (above) written out, with the master's flags in hs[4] (HS_DFLAGS).  Returns the bits.
+    # in hs[2] = HS_KENC_SF, their events in hs[3] = HS_KENC_EV, SF_ENC_EVENT), and
+    # hw.drive_fold_plain written out, with the master's flags in hs[4] (HS_DFLAGS).  Returns the bits.
     i = 0
     while i < 4:
         if mask & (1 << i):
@@ -1894,7 +1865,6 @@ sup_pre = None
 sup_post = None
 enc_read = None
 sd_put = None       # i13log (10.11)
-drive_fold = None
 read_fold = None    # 10.13
 can_tick = None
 dmp_pitch = None
@@ -1929,7 +1899,6 @@ if HAVE_VIPER:
     sup_post = _ns["sup_post"]
     enc_read = _ns["enc_read"]
     sd_put = _ns["sd_put"]          # i13log (10.11)
-    drive_fold = _ns["drive_fold"]
     read_fold = _ns["read_fold"]
     can_tick = _ns["can_tick"]
     dmp_pitch = _ns["dmp_pitch"]

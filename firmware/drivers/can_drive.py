@@ -106,7 +106,7 @@ F_RX_BACKLOG = const(0x20000)       # live: more frames waiting than one tick dr
 
 _EMCY_BITS = const(0x01F0)
 # The drives' summary, as the tick's hardware layer folds it into the supervisor's SF_* bits
-# (firmware/hw.py drive_fold): a drive's link is bad on SUM_LINK leg flags (or on a power state
+# (firmware/hw.py drive_fold_plain): a drive's link is bad on SUM_LINK leg flags (or on a power state
 # other than Operation enabled, or a statusword older than STALE_MS), it is in fault on
 # SUM_FAULT leg flags; SUM_WARN are the master's warning bits.  hw.py keeps const copies of
 # these (checked at its import): the masks are this driver's, the fold is one kernel call.

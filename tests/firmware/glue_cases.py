@@ -1,5 +1,5 @@
-# DriverHw.read's every-tick glue kernel (firmware/kernels.py drive_fold) against its plain twin
-# (firmware/hw.py drive_fold_plain), and the twin against a reference written the way hw.py
+# DriverHw.read's every-tick glue (firmware/hw.py drive_fold_plain, read_fold's last step; its
+# own kernel went in 10.15) against a reference written the way hw.py
 # read it before 10.10 (the CanMaster's public per-drive views, the SF_* names).  Used by
 # test_kernels.py (pytest, unix, wasm) and by perf_tick.py kernels (the emulated boards).
 #

@@ -1505,13 +1505,6 @@ def kernels_equal():
     n, bad, seen = enc_cases.compare(4000, 1, K.enc_read)
     out["enc_read"] = [n, bad, seen]        # seen: enc_cases' path bits, 0xffff = every path
     out["enc_read_words"] = list(enc_cases.every_word(K.enc_read))
-    if K.drive_fold is not None:
-        try:
-            from tests.firmware import glue_cases
-        except ImportError:
-            import glue_cases
-        n, bad, bad_ref = glue_cases.compare(3000, 1, K.drive_fold)
-        out["drive_fold"] = [n, bad + bad_ref]
     if K.read_fold is not None:
         try:
             from tests.firmware import glue_cases

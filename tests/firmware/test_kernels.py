@@ -799,22 +799,20 @@ def test_sd_put_viper_equals_plain_and_append():
         assert logs[0].flags & SD.F_OVERFLOW and logs[0].flags & SD.F_WRITE_ERROR
         assert kinds[1] > 100 and kinds[2] > 10 and kinds[0] > 10, kinds   # each path taken
 # ---- end i13log ------------------------------------------------------------------------------
-def test_drive_fold_twin_against_the_views_and_viper_equals_plain():
+def test_drive_fold_twin_against_the_views():
     # DriverHw.read's drive feedback copy-out and summary fold (docs/performance.md 10.10):
     # random states with edge words, each summary mask bit alone, every power state, the ages
-    # around STALE_MS; the twin against the pre-10.10 code over the CanMaster's views, and the
-    # kernel against the twin (without viper: the twin against itself)
+    # around STALE_MS; the twin against the pre-10.10 code over the CanMaster's views (its own
+    # kernel went in 10.15: read_fold has it written out, test_read_fold_* below)
     import glue_cases
     from firmware import hw as HW
     from firmware.drivers import can_drive as CAN
 
-    assert (K.drive_fold is not None) == HAVE_VIPER
     assert CAN.SUM_LINK == CAN.F_HEARTBEAT_LOST | CAN.F_DRIVE_RESET
     assert CAN.SUM_FAULT == CAN.F_EMCY | CAN.F_DRIVE_FAULT
     assert CAN.SUM_WARN == CAN.F_SEND_FAIL | CAN.F_TPDO_MISSING | CAN.F_RX_BACKLOG
-    fold = K.drive_fold or HW.drive_fold_plain
     for seed in (1, 2, 3):
-        n, bad, bad_ref = glue_cases.compare(2000, seed, fold)
+        n, bad, bad_ref = glue_cases.compare(2000, seed, HW.drive_fold_plain)
         assert bad == 0 and bad_ref == 0, (seed, bad, bad_ref)
 
 
