@@ -1080,7 +1080,8 @@ def read_fold(meas: ptr32, tab, mask: int, hs: ptr32) -> int:
     # finishes that read and calls again without the bits <= i.  Then the fold: angles into
     # meas[0..3] (M_HIP_L.. M_KNEE_R), the encoder summary bits (hips SF_HIP_ENC_*, knees held
     # in hs[2] = HS_KENC_SF, their events in hs[3] = HS_KENC_EV, SF_ENC_EVENT), and
-    # hw.drive_fold_plain written out, with the master's flags in hs[4] (HS_DFLAGS).  Returns the bits.
+    # hw.drive_fold_plain written out, with the master's flags in hs[4] (HS_DFLAGS).  Returns
+    # the bits.
     i = 0
     while i < 4:
         if mask & (1 << i):
