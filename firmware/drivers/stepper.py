@@ -299,9 +299,10 @@ def poll_plain(s, r, bus, q):
     """The plain twin of kernels.stp_poll: poll() up to its homing writes.  s = TMC5130._s,
     r = the 5-byte reply buffer, bus = (cs.value, spi.write_readinto, the RAMP_STAT and the
     DRV_STATUS read datagrams, r: the kernel hands the buffer on as an object), q = the last
-    quiet RAMP_STAT reply (bytes 0..4) and DRV_STATUS reply (5..9).  One datagram: read RAMP_STAT and DRV_STATUS alternately (each reply carries
-    the other one's data, FS §2), then the lock state machine.  Returns the lock state, or
-    R_HOMING (nothing done) while re-referencing after homing."""
+    quiet RAMP_STAT reply (bytes 0..4) and DRV_STATUS reply (5..9).  One datagram: read
+    RAMP_STAT and DRV_STATUS alternately (each reply carries the other one's data, FS §2), then
+    the lock state machine.  Returns the lock state, or R_HOMING (nothing done) while
+    re-referencing after homing."""
     if s[S_HOME] >= 2:
         return R_HOMING
     # the read datagram, then its reply decoded unless it is the quiet reply already decoded
