@@ -182,42 +182,39 @@ def load_image(path=DMP_IMAGE_PATH):
     return img
 
 
-# State words of MPU9250._s (the names in _STATE_NAMES read as attributes: imu.flags); the
-# tick's poll is one kernel call on them (kernels.imu_poll, or poll_plain below; docs/
-# performance.md 10.15).  Written only through the array (set_poll_ms() for the poll period).
+# State words of MPU9250._s (their names, _NAMES, read as attributes: imu.flags); the tick's
+# poll is one kernel call on them (kernels.imu_poll, or poll_plain below; docs/performance.md
+# 10.15).  Written only through the array (set_poll_ms() for the poll period).  Private but the
+# two the hardware layer reads: a public const is a module global, in RAM on a board.
 S_FLAGS = const(0)         # flags (F_*)
-S_READY = const(1)         # ready: init() done
-S_RESET_LEFT = const(2)    # ms left of a FIFO reset's wait (FS §3)
-S_POLL_MS = const(3)       # poll_ms: ms between two poll() calls
-S_FIFO_COUNT = const(4)    # fifo_count: the last FIFO count read
+_S_READY = const(1)        # ready: init() done
+_S_RESET_LEFT = const(2)   # ms left of a FIFO reset's wait (FS §3)
+_S_POLL_MS = const(3)      # poll_ms: ms between two poll() calls
+_S_FIFO_COUNT = const(4)   # fifo_count: the last FIFO count read
 S_PITCH = const(5)         # pitch_mdeg
-S_PACKETS = const(6)       # packets accepted
-S_AGE = const(7)           # age_ms: ms since the last good packet (capped)
-S_OVERFLOWS = const(8)
-S_CORRUPT = const(9)
-S_MISALIGNED = const(10)
-S_FIFO_RESETS = const(11)
-S_MOUNT = const(12)        # mount (MOUNT_*)
-S_WORDS = const(13)
+_S_PACKETS = const(6)      # packets accepted
+_S_AGE = const(7)          # age_ms: ms since the last good packet (capped)
+_S_OVERFLOWS = const(8)
+_S_CORRUPT = const(9)
+_S_MISALIGNED = const(10)
+_S_FIFO_RESETS = const(11)
+_S_MOUNT = const(12)       # mount (MOUNT_*)
+_S_WORDS = const(13)
 
-_STATE_NAMES = {
-    "flags": S_FLAGS, "ready": S_READY, "_reset_left": S_RESET_LEFT, "poll_ms": S_POLL_MS,
-    "fifo_count": S_FIFO_COUNT, "pitch_mdeg": S_PITCH, "packets": S_PACKETS, "age_ms": S_AGE,
-    "overflows": S_OVERFLOWS, "corrupt": S_CORRUPT, "misaligned": S_MISALIGNED,
-    "fifo_resets": S_FIFO_RESETS, "mount": S_MOUNT,
-}
+_NAMES = ("flags", "ready", "_reset_left", "poll_ms", "fifo_count", "pitch_mdeg", "packets",
+          "age_ms", "overflows", "corrupt", "misaligned", "fifo_resets", "mount")   # by word
 
 # poll_plain / kernels.imu_poll results below 0: what MPU9250.poll() finishes in Python
-R_RESET_DONE = const(-1)   # the FIFO reset's wait is over: _fifo_reset_finish, then no packet
-R_RESET = const(-2)        # overflow, misaligned count or corrupt packet (counted and
+_R_RESET_DONE = const(-1)   # the FIFO reset's wait is over: _fifo_reset_finish, then no packet
+_R_RESET = const(-2)        # overflow, misaligned count or corrupt packet (counted and
                            # flagged): _fifo_reset_start, then no packet
 
 
 def no_packet_plain(s):
-    a = s[S_AGE]
+    a = s[_S_AGE]
     if a < _AGE_CAP:
-        a += s[S_POLL_MS]
-        s[S_AGE] = a
+        a += s[_S_POLL_MS]
+        s[_S_AGE] = a
     if a > STALE_MS:
         s[S_FLAGS] |= F_STALE
     return 0
@@ -228,15 +225,15 @@ def poll_plain(s, r3, bus, rp):
     MPU9250._s, r3 / rp = the FIFO count and packet reply buffers, bus = (cs.value,
     spi.write_readinto, FIFO count command, r3, FIFO burst command, rp, dmp_pitch, quat, nd,
     the 2-byte register command and reply buffers).  Reads at most one whole packet: 1 if a new
-    quaternion was accepted, 0 if not, or R_RESET_DONE / R_RESET (no packet either)."""
-    if not s[S_READY]:
+    quaternion was accepted, 0 if not, or _R_RESET_DONE / _R_RESET (no packet either)."""
+    if not s[_S_READY]:
         return no_packet_plain(s)
-    rl = s[S_RESET_LEFT]
+    rl = s[_S_RESET_LEFT]
     if rl > 0:
-        rl -= s[S_POLL_MS]
-        s[S_RESET_LEFT] = rl
+        rl -= s[_S_POLL_MS]
+        s[_S_RESET_LEFT] = rl
         if rl <= 0:
-            return R_RESET_DONE
+            return _R_RESET_DONE
         return no_packet_plain(s)
     # FIFO count
     cs = bus[0]
@@ -245,7 +242,7 @@ def poll_plain(s, r3, bus, rp):
     wr(bus[2], bus[3])
     cs(1)
     n = ((r3[1] & 0x1F) << 8) | r3[2]
-    s[S_FIFO_COUNT] = n
+    s[_S_FIFO_COUNT] = n
     if n > (FIFO_SIZE >> 1):  # FS §6 step 2: INT_STATUS (as _rreg(), written out)
         t = bus[9]
         t[0] = _INT_STATUS | _READ
@@ -254,29 +251,29 @@ def poll_plain(s, r3, bus, rp):
         wr(t, bus[10])
         cs(1)
         if bus[10][1] & _FIFO_OFLOW_INT:
-            s[S_OVERFLOWS] += 1
+            s[_S_OVERFLOWS] += 1
             s[S_FLAGS] |= F_OVERFLOW
-            return R_RESET
+            return _R_RESET
     if n < PACKET_LEN:
         return no_packet_plain(s)
     if n % PACKET_LEN:
-        s[S_MISALIGNED] += 1
+        s[_S_MISALIGNED] += 1
         s[S_FLAGS] |= F_MISALIGNED
-        return R_RESET
+        return _R_RESET
     # the burst's command bytes (address, then zeros) are set once in __init__ and never
     # written: no per-packet loop clearing them
     cs(0)
     wr(bus[4], bus[5])
     cs(1)
     # magnitude check, remap (FS §6, §8) and the pitch: one kernel call
-    p = bus[6](bus[5], s[S_MOUNT], bus[7], bus[8])
+    p = bus[6](bus[5], s[_S_MOUNT], bus[7], bus[8])
     if p == PITCH_BAD:
-        s[S_CORRUPT] += 1
+        s[_S_CORRUPT] += 1
         s[S_FLAGS] |= F_CORRUPT
-        return R_RESET
+        return _R_RESET
     s[S_PITCH] = p
-    s[S_PACKETS] += 1
-    s[S_AGE] = 0
+    s[_S_PACKETS] += 1
+    s[_S_AGE] = 0
     s[S_FLAGS] &= ~(_EVENTS | F_STALE)
     return 1
 
@@ -304,15 +301,15 @@ class MPU9250:
         self._tm = bytearray(1 + DMP_CHUNK)    # memory port burst (init only)
         self._rm = bytearray(1 + DMP_CHUNK)
         self.quat = array("i", [16384, 0, 0, 0])  # body-frame w, x, y, z in Q14
-        st = array("i", [0] * S_WORDS)
+        st = array("i", [0] * _S_WORDS)
         self._s = st
         st[S_FLAGS] = F_NOT_READY
-        st[S_MOUNT] = mount
+        st[_S_MOUNT] = mount
         self.who_am_i = -1
         self.verify_errors = 0
         # ms between two poll() calls: the tick polls the DMP's 200 Hz FIFO in its own slot
         # every 5 ms (firmware/hw.py slot table); the ages and the reset wait count ms
-        st[S_POLL_MS] = 1
+        st[_S_POLL_MS] = 1
         # poll()'s buffers and bound methods for the kernel, in one tuple (poll_plain)
         self._bus = (self._cs, self._wr, self._tc, self._r3, self._tp, self._rp, dmp_pitch,
                      self.quat, self._nd, self._t2, self._r2)
@@ -320,15 +317,15 @@ class MPU9250:
 
     def __getattr__(self, name):
         # Only called for names that are no instance attribute: the state words' names
-        # (_STATE_NAMES).  Not for the tick, which reads self._s itself.
-        i = _STATE_NAMES.get(name)
-        if i is None:
+        # (_NAMES).  Not for the tick, which reads self._s itself.
+        try:
+            return self._s[_NAMES.index(name)]
+        except ValueError:
             raise AttributeError(name)
-        return self._s[i]
 
     def set_poll_ms(self, ms):
         """ms between two poll() calls (the hardware layer's slot period; background)."""
-        self._s[S_POLL_MS] = ms
+        self._s[_S_POLL_MS] = ms
 
     # --- register access (tick-safe) -----------------------------------------------------------
     def _wreg(self, reg, val):
@@ -418,9 +415,9 @@ class MPU9250:
         together with the image (eMD dmp_enable_feature material, not in this repository).
         """
         st = self._s
-        st[S_READY] = 0
+        st[_S_READY] = 0
         st[S_FLAGS] = F_NOT_READY
-        st[S_RESET_LEFT] = 0
+        st[_S_RESET_LEFT] = 0
         w = self._wreg
         w(_USER_CTRL, _I2C_IF_DIS)
         w(_PWR_MGMT_1, _H_RESET)
@@ -469,8 +466,8 @@ class MPU9250:
         self._fifo_reset_start()
         self._delay(FIFO_RESET_MS)
         self._fifo_reset_finish()
-        st[S_READY] = 1
-        st[S_AGE] = 0
+        st[_S_READY] = 1
+        st[_S_AGE] = 0
         st[S_FLAGS] = 0
         return E_OK
 
@@ -481,7 +478,7 @@ class MPU9250:
         self._wreg(_USER_CTRL, _I2C_IF_DIS)
         self._wreg(_USER_CTRL, _I2C_IF_DIS | _FIFO_RST | _DMP_RST)
         st = self._s
-        st[S_RESET_LEFT] = FIFO_RESET_MS
+        st[_S_RESET_LEFT] = FIFO_RESET_MS
         st[S_FLAGS] |= F_RESETTING
 
     def _fifo_reset_finish(self):
@@ -489,8 +486,8 @@ class MPU9250:
         self._wreg(_INT_ENABLE, _DMP_INT_EN)
         self._wreg(_FIFO_EN, 0)
         st = self._s
-        st[S_RESET_LEFT] = 0
-        st[S_FIFO_RESETS] += 1
+        st[_S_RESET_LEFT] = 0
+        st[_S_FIFO_RESETS] += 1
         st[S_FLAGS] &= ~F_RESETTING
 
     # --- tick ----------------------------------------------------------------------------------
@@ -503,9 +500,9 @@ class MPU9250:
         return self.poll_reset(r)
 
     def poll_reset(self, r):
-        """The rest of a poll whose kernel returned r < 0 (R_RESET_DONE, R_RESET): the FIFO
+        """The rest of a poll whose kernel returned r < 0 (_R_RESET_DONE, _R_RESET): the FIFO
         reset's writes, then no packet."""
-        if r == R_RESET_DONE:
+        if r == _R_RESET_DONE:
             self._fifo_reset_finish()
         else:
             self._fifo_reset_start()

@@ -164,72 +164,68 @@ def ramp_registers(profile, fclk_hz):
     return regs
 
 
-# State words of TMC5130._s.  The names in _STATE_NAMES read as attributes (drv.lock_state);
-# they are written only through the array (set_timeout() for the move limit).
+# State words of TMC5130._s.  Their names (_NAMES) read as attributes (drv.lock_state); they
+# are written only through the array (set_timeout() for the move limit).  Private but the two
+# the hardware layer reads: a public const is a module global, in RAM on a board.
 S_LOCK = const(0)          # lock_state
 S_FLAGS = const(1)         # flags
-S_SEEN = const(2)          # flags_seen
-S_STATUS = const(3)        # status: last SPI_STATUS byte
-S_RAMP = const(4)          # ramp_stat: last RAMP_STAT (14 bits)
-S_DRV_HI = const(5)        # drv_hi: last DRV_STATUS bits 31..24
-S_CS = const(6)            # cs_actual: last actual current scale (DRV_STATUS[20:16])
-S_SG = const(7)            # sg_result: last stallGuard2 load value (DRV_STATUS[9:0])
-S_MOVE = const(8)          # move_ms: polls since the current move was commanded
-S_LAST_MOVE = const(9)     # last_move_ms: duration of the last completed move (polls)
-S_XFERS = const(10)        # transfers
-S_BAD = const(11)          # bad_replies
-S_BAD_RUN = const(12)      # consecutive implausible replies
-S_PENDING = const(13)      # what the previous datagram asked for (_PENDING_NONE: a write)
-S_NEXT = const(14)         # the register poll() reads next
-S_SETTLE = const(15)       # replies still ignored after a go-to
-S_HOME = const(16)         # 0 idle, 1 running into the stop, 2/3 re-referencing
-S_TIMEOUT = const(17)      # timeout_ms: a move's limit, polls (set_timeout)
-S_QF_RS = const(18)        # .flags after the last quiet RAMP_STAT reply (-1: none, see __init__)
-S_QF_DS = const(19)        # the same for DRV_STATUS
-S_HOMED = const(20)        # homed: XACTUAL agrees with the tang (cleared by every LOCK_FAULT)
-S_TIMEOUTS = const(21)     # timeouts
-S_STALLS = const(22)       # stalls
-S_LOCK_FAULTS = const(23)  # lock_faults
-S_WORDS = const(24)
+_S_SEEN = const(2)         # flags_seen
+_S_STATUS = const(3)       # status: last SPI_STATUS byte
+_S_RAMP = const(4)         # ramp_stat: last RAMP_STAT (14 bits)
+_S_DRV_HI = const(5)       # drv_hi: last DRV_STATUS bits 31..24
+_S_CS = const(6)           # cs_actual: last actual current scale (DRV_STATUS[20:16])
+_S_SG = const(7)           # sg_result: last stallGuard2 load value (DRV_STATUS[9:0])
+_S_MOVE = const(8)         # move_ms: polls since the current move was commanded
+_S_LAST_MOVE = const(9)    # last_move_ms: duration of the last completed move (polls)
+_S_XFERS = const(10)       # transfers
+_S_BAD = const(11)         # bad_replies
+_S_BAD_RUN = const(12)     # consecutive implausible replies
+_S_PENDING = const(13)     # what the previous datagram asked for (_PENDING_NONE: a write)
+_S_NEXT = const(14)        # the register poll() reads next
+_S_SETTLE = const(15)      # replies still ignored after a go-to
+_S_HOME = const(16)        # 0 idle, 1 running into the stop, 2/3 re-referencing
+_S_TIMEOUT = const(17)     # timeout_ms: a move's limit, polls (set_timeout)
+_S_QF_RS = const(18)       # .flags after the last quiet RAMP_STAT reply (-1: none, see __init__)
+_S_QF_DS = const(19)       # the same for DRV_STATUS
+_S_HOMED = const(20)       # homed: XACTUAL agrees with the tang (cleared by every LOCK_FAULT)
+_S_TIMEOUTS = const(21)    # timeouts
+_S_STALLS = const(22)      # stalls
+_S_LOCK_FAULTS = const(23)  # lock_faults
+_S_WORDS = const(24)
 
-_STATE_NAMES = {
-    "lock_state": S_LOCK, "flags": S_FLAGS, "flags_seen": S_SEEN, "status": S_STATUS,
-    "ramp_stat": S_RAMP, "drv_hi": S_DRV_HI, "cs_actual": S_CS, "sg_result": S_SG,
-    "move_ms": S_MOVE, "last_move_ms": S_LAST_MOVE, "transfers": S_XFERS,
-    "bad_replies": S_BAD, "_bad_run": S_BAD_RUN, "_pending": S_PENDING, "_next_read": S_NEXT,
-    "_settle": S_SETTLE, "_home_phase": S_HOME, "timeout_ms": S_TIMEOUT, "_qf_rs": S_QF_RS,
-    "_qf_ds": S_QF_DS, "homed": S_HOMED, "timeouts": S_TIMEOUTS, "stalls": S_STALLS,
-    "lock_faults": S_LOCK_FAULTS,
-}
+_NAMES = ("lock_state", "flags", "flags_seen", "status", "ramp_stat", "drv_hi", "cs_actual",
+          "sg_result", "move_ms", "last_move_ms", "transfers", "bad_replies", "_bad_run",
+          "_pending", "_next_read", "_settle", "_home_phase", "timeout_ms", "_qf_rs", "_qf_ds",
+          "homed", "timeouts", "stalls", "lock_faults")     # by word (a tuple: no dict in RAM)
 
 # poll_plain / kernels.stp_poll: the result when the driver is re-referencing after homing
 # (_home_phase 2, 3): poll() writes instead (_poll_homing); every other result is the new
 # lock state
-R_HOMING = const(-1)
+_R_HOMING = const(-1)
 
 
 def _raise_s(s, bit):
     s[S_FLAGS] |= bit
-    s[S_SEEN] |= bit
+    s[_S_SEEN] |= bit
 
 
 def fault_plain(s):
     """Whatever went wrong, steps may have been lost: home before the next move."""
-    s[S_HOMED] = 0
-    s[S_HOME] = 0
+    s[_S_HOMED] = 0
+    s[_S_HOME] = 0
     if s[S_LOCK] != LOCK_FAULT:
         s[S_LOCK] = LOCK_FAULT
-        s[S_LOCK_FAULTS] += 1
+        s[_S_LOCK_FAULTS] += 1
 
 
 def stall_plain(s):
-    hp = s[S_HOME]
+    hp = s[_S_HOME]
     if hp == 1:
-        s[S_HOME] = 2                    # the end stop: re-reference on the next poll
+        s[_S_HOME] = 2                    # the end stop: re-reference on the next poll
         return
     ls = s[S_LOCK]
     if hp == 0 and (ls == LOCKING or ls == UNLOCKING):
-        s[S_STALLS] += 1
+        s[_S_STALLS] += 1
         _raise_s(s, F_STALL)
         fault_plain(s)
 
@@ -248,41 +244,41 @@ def decode_plain(s, r, answered):
         allones = st == 0xFF and r[1] == 0xFF and r[2] == 0xFF and r[3] == 0xFF and r[4] == 0xFF
         allzero = st == 0 and r[1] == 0 and r[2] == 0 and r[3] == 0 and r[4] == 0
         if allones or (allzero and answered == DRV_STATUS):
-            s[S_BAD] = (s[S_BAD] + 1) & 0x3FFFFFFF
-            if s[S_BAD_RUN] < 1000:
-                s[S_BAD_RUN] += 1
-            if s[S_BAD_RUN] >= _NO_RESPONSE_AFTER:
+            s[_S_BAD] = (s[_S_BAD] + 1) & 0x3FFFFFFF
+            if s[_S_BAD_RUN] < 1000:
+                s[_S_BAD_RUN] += 1
+            if s[_S_BAD_RUN] >= _NO_RESPONSE_AFTER:
                 _raise_s(s, F_NO_RESPONSE)
             return 0
     # .flags computed in a local and stored once (flags_seen once: every bit .flags ever
     # had is in flags_seen already, each setter ORs both)
     f = s[S_FLAGS]
     if not allzero:
-        s[S_BAD_RUN] = 0
+        s[_S_BAD_RUN] = 0
         f &= ~F_NO_RESPONSE
-    s[S_STATUS] = st
+    s[_S_STATUS] = st
     # SPI_STATUS reset_flag / driver_error are F_RESET / F_DRIVER_ERROR bit for bit
     f = (f & ~(F_RESET | F_DRIVER_ERROR)) | (st & (ST_RESET_FLAG | ST_DRIVER_ERROR))
     quiet = 0 if allzero else 1
     if answered == RAMP_STAT:
         s[S_FLAGS] = f
-        s[S_SEEN] |= f
+        s[_S_SEEN] |= f
         rs = (r[3] << 8) | r[4]
-        s[S_RAMP] = rs
+        s[_S_RAMP] = rs
         if rs & RS_EVENT_STOP_SG:
             stall_plain(s)
             quiet = 0
     elif answered == DRV_STATUS:
         hi = r[1]
-        s[S_DRV_HI] = hi
-        s[S_CS] = r[2] & 0x1F
-        s[S_SG] = ((r[3] & 0x03) << 8) | r[4]
+        s[_S_DRV_HI] = hi
+        s[_S_CS] = r[2] & 0x1F
+        s[_S_SG] = ((r[3] & 0x03) << 8) | r[4]
         # ot, otpw, s2ga, s2gb are F_OT .. F_S2GB one bit up (checked at import)
         f = (f & ~_DS_FLAGS) | ((hi & _DS_SHIFTED) << 1)
         if hi & (DS_OLA | DS_OLB):
             f |= F_OPEN_LOAD
         s[S_FLAGS] = f
-        s[S_SEEN] |= f
+        s[_S_SEEN] |= f
         # stallGuard is meaningful only while moving (FS §6: at standstill it is not valid)
         if hi & DS_STALLGUARD:
             quiet = 0
@@ -291,7 +287,7 @@ def decode_plain(s, r, answered):
                 stall_plain(s)
     else:
         s[S_FLAGS] = f
-        s[S_SEEN] |= f
+        s[_S_SEEN] |= f
     return quiet
 
 
@@ -301,41 +297,41 @@ def poll_plain(s, r, bus, q):
     DRV_STATUS read datagrams, r: the kernel hands the buffer on as an object), q = the last
     quiet RAMP_STAT reply (bytes 0..4) and DRV_STATUS reply (5..9).  One datagram: read
     RAMP_STAT and DRV_STATUS alternately (each reply carries the other one's data, FS §2), then
-    the lock state machine.  Returns the lock state, or R_HOMING (nothing done) while
+    the lock state machine.  Returns the lock state, or _R_HOMING (nothing done) while
     re-referencing after homing."""
-    if s[S_HOME] >= 2:
-        return R_HOMING
+    if s[_S_HOME] >= 2:
+        return _R_HOMING
     # the read datagram, then its reply decoded unless it is the quiet reply already decoded
     # for that register (see TMC5130.__init__)
-    nxt = s[S_NEXT]
+    nxt = s[_S_NEXT]
     cs = bus[0]
     cs(0)
     if nxt == RAMP_STAT:
-        s[S_NEXT] = DRV_STATUS
+        s[_S_NEXT] = DRV_STATUS
         bus[1](bus[2], bus[4])
     else:
-        s[S_NEXT] = RAMP_STAT
+        s[_S_NEXT] = RAMP_STAT
         bus[1](bus[3], bus[4])
     cs(1)
-    s[S_XFERS] = (s[S_XFERS] + 1) & 0x3FFFFFFF
-    answered = s[S_PENDING]
-    s[S_PENDING] = nxt
+    s[_S_XFERS] = (s[_S_XFERS] + 1) & 0x3FFFFFFF
+    answered = s[_S_PENDING]
+    s[_S_PENDING] = nxt
     if answered == RAMP_STAT or answered == DRV_STATUS:
         o = 0 if answered == RAMP_STAT else 5
-        qf = S_QF_RS if answered == RAMP_STAT else S_QF_DS
+        qf = _S_QF_RS if answered == RAMP_STAT else _S_QF_DS
         if (s[S_FLAGS] == s[qf] and r[0] == q[o] and r[1] == q[o + 1] and r[2] == q[o + 2]
                 and r[3] == q[o + 3] and r[4] == q[o + 4]):
-            s[S_STATUS] = r[0]
+            s[_S_STATUS] = r[0]
         elif decode_plain(s, r, answered):
             for i in range(5):
                 q[o + i] = r[i]
             s[qf] = s[S_FLAGS]
         else:
-            s[S_QF_RS] = -1            # (a bad reply also changes what the other one means)
-            s[S_QF_DS] = -1
+            s[_S_QF_RS] = -1            # (a bad reply also changes what the other one means)
+            s[_S_QF_DS] = -1
     else:
-        s[S_QF_RS] = -1
-        s[S_QF_DS] = -1
+        s[_S_QF_RS] = -1
+        s[_S_QF_DS] = -1
         decode_plain(s, r, answered)
     ls = s[S_LOCK]
     if s[S_FLAGS] & _LOSS_OF_CONTROL:
@@ -343,25 +339,25 @@ def poll_plain(s, r, bus, q):
         fault_plain(s)
         return s[S_LOCK]
     if ls & 1:                         # LOCKING or UNLOCKING (the odd states, checked below)
-        m = s[S_MOVE] + 1
-        s[S_MOVE] = m
-        if s[S_SETTLE] > 0:
-            s[S_SETTLE] -= 1
-        elif (s[S_STATUS] & ST_POSITION_REACHED) and s[S_BAD_RUN] == 0:
-            if s[S_HOME] == 1:
+        m = s[_S_MOVE] + 1
+        s[_S_MOVE] = m
+        if s[_S_SETTLE] > 0:
+            s[_S_SETTLE] -= 1
+        elif (s[_S_STATUS] & ST_POSITION_REACHED) and s[_S_BAD_RUN] == 0:
+            if s[_S_HOME] == 1:
                 # travelled the whole way without meeting the stop: no reference
                 _raise_s(s, F_HOME_FAILED)
                 fault_plain(s)
                 return s[S_LOCK]
             ls = LOCKED if ls == LOCKING else UNLOCKED
             s[S_LOCK] = ls
-            s[S_LAST_MOVE] = m
+            s[_S_LAST_MOVE] = m
             return ls
-        limit = s[S_TIMEOUT]
-        if s[S_HOME] == 1:
+        limit = s[_S_TIMEOUT]
+        if s[_S_HOME] == 1:
             limit = limit + limit
         if m > limit:
-            s[S_TIMEOUTS] += 1
+            s[_S_TIMEOUTS] += 1
             _raise_s(s, F_LOCK_TIMEOUT)
             fault_plain(s)
             return s[S_LOCK]
@@ -383,7 +379,7 @@ class TMC5130:
         self._cs(1)
         self._w = bytearray(5)
         self._r = bytearray(5)
-        s = array("i", [0] * S_WORDS)
+        s = array("i", [0] * _S_WORDS)
         self._s = s
         self.lock_pos = lock_pos
         self.unlock_pos = unlock_pos
@@ -394,13 +390,13 @@ class TMC5130:
         self._home_target = stop_pos - step if stop_pos <= unlock_pos else stop_pos + step
         self._final = 0          # where to go after homing
         self.homings = 0
-        s[S_TIMEOUT] = timeout_ms
+        s[_S_TIMEOUT] = timeout_ms
         self.fclk_hz = fclk_hz
         self.ramp = ramp_registers(profile, fclk_hz)
         s[S_LOCK] = UNLOCKED
         self.version = 0         # IOIN[31:24] read by init()
-        s[S_PENDING] = _PENDING_NONE
-        s[S_NEXT] = RAMP_STAT
+        s[_S_PENDING] = _PENDING_NONE
+        s[_S_NEXT] = RAMP_STAT
         # poll()'s two read datagrams, constant (address byte, zero data): no byte stores
         w_rs = bytearray(5)
         w_rs[0] = RAMP_STAT
@@ -409,26 +405,26 @@ class TMC5130:
         self._bus = (self._cs, self._xfer_spi, w_rs, w_ds, self._r)
         # The last "quiet" reply decoded for each of the two polled registers (good, no stall
         # or stop event: RAMP_STAT in bytes 0..4, DRV_STATUS in 5..9) and .flags as that
-        # decode left them (S_QF_RS, S_QF_DS).  The same reply again with the same flags
+        # decode left them (_S_QF_RS, _S_QF_DS).  The same reply again with the same flags
         # decodes to exactly the same state (the decode is a function of the reply and the
         # flags there), so poll() skips the decode: a clutch at rest answers the same two
         # replies for seconds.  Any other datagram (_xfer) forgets both (flags -1).
         self._q = bytearray(10)
-        s[S_QF_RS] = -1
-        s[S_QF_DS] = -1
+        s[_S_QF_RS] = -1
+        s[_S_QF_DS] = -1
         self._poll = stp_poll
 
     def __getattr__(self, name):
         # Only called for names that are no instance attribute: the state words' names
-        # (_STATE_NAMES).  Not for the tick, which reads self._s itself.
-        i = _STATE_NAMES.get(name)
-        if i is None:
+        # (_NAMES).  Not for the tick, which reads self._s itself.
+        try:
+            return self._s[_NAMES.index(name)]
+        except ValueError:
             raise AttributeError(name)
-        return self._s[i]
 
     def set_timeout(self, ms):
         """The limit of a move (timeout_ms), polls (background)."""
-        self._s[S_TIMEOUT] = ms
+        self._s[_S_TIMEOUT] = ms
 
     # ------------------------------------------------------------------ datagram layer
     def _xfer(self, addr_byte, value):
@@ -444,11 +440,11 @@ class TMC5130:
         self._xfer_spi(w, self._r)
         self._cs(1)
         s = self._s
-        s[S_XFERS] = (s[S_XFERS] + 1) & 0x3FFFFFFF   # stays a small int (31-bit port)
-        s[S_QF_RS] = -1        # poll()'s quiet-reply shortcut: not across another datagram
-        s[S_QF_DS] = -1
-        decode_plain(s, self._r, s[S_PENDING])
-        s[S_PENDING] = _PENDING_NONE if addr_byte & _WRITE else addr_byte
+        s[_S_XFERS] = (s[_S_XFERS] + 1) & 0x3FFFFFFF   # stays a small int (31-bit port)
+        s[_S_QF_RS] = -1        # poll()'s quiet-reply shortcut: not across another datagram
+        s[_S_QF_DS] = -1
+        decode_plain(s, self._r, s[_S_PENDING])
+        s[_S_PENDING] = _PENDING_NONE if addr_byte & _WRITE else addr_byte
 
     def _raise(self, bit):
         _raise_s(self._s, bit)
@@ -462,8 +458,8 @@ class TMC5130:
         one's data, FS §2), then step the lock state machine (stp_poll).  Returns .lock_state.
         While re-referencing after homing it writes instead (2 datagrams, then 1)."""
         r = self._poll(self._s, self._r, self._bus, self._q)
-        if r == R_HOMING:
-            return self._poll_homing(self._s[S_HOME])
+        if r == _R_HOMING:
+            return self._poll_homing(self._s[_S_HOME])
         return r
 
     def _poll_homing(self, hp):
@@ -474,16 +470,16 @@ class TMC5130:
             # aim at the real target
             self._xfer(_WRITE | XACTUAL, self.stop_pos)
             self._xfer(_WRITE | XTARGET, self._final)
-            s[S_HOME] = 3
+            s[_S_HOME] = 3
             return s[S_LOCK]
         if hp == 3:
             self._xfer(_WRITE | RAMP_STAT, RS_EVENT_STOP_SG)   # release the stop: move on
-            s[S_RAMP] &= ~RS_EVENT_STOP_SG
-            s[S_HOME] = 0
-            s[S_HOMED] = 1
+            s[_S_RAMP] &= ~RS_EVENT_STOP_SG
+            s[_S_HOME] = 0
+            s[_S_HOMED] = 1
             self.homings += 1
-            s[S_MOVE] = 0
-            s[S_SETTLE] = _SETTLE
+            s[_S_MOVE] = 0
+            s[_S_SETTLE] = _SETTLE
         return s[S_LOCK]
 
     def lock(self):
@@ -508,25 +504,25 @@ class TMC5130:
             self._xfer(GSTAT, 0)
             self._xfer(_WRITE | GSTAT, 0x02)
             s[S_FLAGS] &= ~F_DRIVER_ERROR
-        if s[S_LOCK] == LOCK_FAULT and (s[S_RAMP] & RS_EVENT_STOP_SG):
+        if s[S_LOCK] == LOCK_FAULT and (s[_S_RAMP] & RS_EVENT_STOP_SG):
             # release a stallGuard stop before retrying (write-1-to-clear; FS §4/§6 ⚠)
             self._xfer(_WRITE | RAMP_STAT, RS_EVENT_STOP_SG)
-            s[S_RAMP] &= ~RS_EVENT_STOP_SG
+            s[_S_RAMP] &= ~RS_EVENT_STOP_SG
         s[S_FLAGS] &= ~(F_STALL | F_LOCK_TIMEOUT | F_HOME_FAILED)
-        if s[S_HOMED]:
+        if s[_S_HOMED]:
             self._xfer(_WRITE | XTARGET, target)
         else:
             # home first: run into the end stop with sg_stop armed (SW_MODE bit 10)
             self._final = target
-            s[S_HOME] = 1
+            s[_S_HOME] = 1
             self._xfer(_WRITE | XTARGET, self._home_target)
         s[S_LOCK] = state
-        s[S_MOVE] = 0
-        s[S_SETTLE] = _SETTLE
+        s[_S_MOVE] = 0
+        s[_S_SETTLE] = _SETTLE
 
     def clear_seen(self):
         s = self._s
-        s[S_SEEN] = s[S_FLAGS]
+        s[_S_SEEN] = s[S_FLAGS]
 
     # ------------------------------------------------------------------ background API
     def write_reg(self, addr, value):
@@ -542,11 +538,11 @@ class TMC5130:
         self._xfer_spi(w, self._r)
         self._cs(1)
         s = self._s
-        s[S_XFERS] = (s[S_XFERS] + 1) & 0x3FFFFFFF
-        s[S_QF_RS] = -1
-        s[S_QF_DS] = -1
-        decode_plain(s, self._r, s[S_PENDING])
-        s[S_PENDING] = _PENDING_NONE
+        s[_S_XFERS] = (s[_S_XFERS] + 1) & 0x3FFFFFFF
+        s[_S_QF_RS] = -1
+        s[_S_QF_DS] = -1
+        decode_plain(s, self._r, s[_S_PENDING])
+        s[_S_PENDING] = _PENDING_NONE
 
     def read_reg(self, addr):
         """Read a register (background): two datagrams (FS §2); returns the unsigned 32-bit value
@@ -554,7 +550,7 @@ class TMC5130:
         self._xfer(addr, 0)
         self._xfer(addr, 0)
         r = self._r
-        if self._s[S_BAD_RUN]:
+        if self._s[_S_BAD_RUN]:
             return -1
         return (r[1] << 24) | (r[2] << 16) | (r[3] << 8) | r[4]
 
@@ -564,7 +560,7 @@ class TMC5130:
         be at the unlock position, it then starts homing against the tang's end stop followed by
         the move to the unlock position (lock_state UNLOCKING until poll() confirms UNLOCKED).  Returns True on success; on failure sets F_INIT_FAILED and LOCK_FAULT."""
         s = self._s
-        s[S_BAD_RUN] = 0
+        s[_S_BAD_RUN] = 0
         self.read_reg(GSTAT)                 # FS §10: read GSTAT once to clear reset_flag
         self.write_reg(GSTAT, 0x07)          # FS §4 ⚠: some parts are write-1-to-clear
         self.write_reg(GCONF, GCONF_VALUE)
@@ -589,16 +585,16 @@ class TMC5130:
         io = self.read_reg(IOIN)
         self.version = (io >> 24) & 0xFF if io >= 0 else 0
         self.read_reg(GSTAT)                 # a reset during bring-up would show here
-        s[S_NEXT] = RAMP_STAT
-        s[S_MOVE] = 0
+        s[_S_NEXT] = RAMP_STAT
+        s[_S_MOVE] = 0
         if chop != CHOPCONF_VALUE:
             self._raise(F_INIT_FAILED)
             self._fault()
             return False
         s[S_FLAGS] &= ~(F_INIT_FAILED | F_STALL | F_LOCK_TIMEOUT | F_RESET | F_HOME_FAILED)
-        s[S_HOME] = 0
-        s[S_HOMED] = 1 if homed else 0
-        s[S_SEEN] = s[S_FLAGS]               # the power-up reset_flag is expected: start afresh
+        s[_S_HOME] = 0
+        s[_S_HOMED] = 1 if homed else 0
+        s[_S_SEEN] = s[S_FLAGS]               # the power-up reset_flag is expected: start afresh
         if homed:
             s[S_LOCK] = UNLOCKED
         else:

@@ -9,6 +9,7 @@ from firmware.drivers import mpu9250 as IMU
 from hil_bench.stand_ins.stub_hw import imu_packet
 
 _PKT = imu_packet(5000)
+_READY = IMU._NAMES.index("ready")
 _COUNTS = (0, 0, 28, 28, 28, 56, 27, 40, 0, 28, 560, 1008, 600, 28, 3, 28)
 
 
@@ -55,15 +56,15 @@ def compare(n, seed):
     b._poll = IMU.poll_plain
     bad = 0
     for d in (a, b):
-        d._s[IMU.S_READY] = 1                      # (init() needs a DMP image)
+        d._s[_READY] = 1                      # (init() needs a DMP image)
         d.set_poll_ms(5)
     for i in range(n):
         if i == n // 2:
             for d in (a, b):
-                d._s[IMU.S_READY] = 0              # not ready: ageing only
+                d._s[_READY] = 0              # not ready: ageing only
         if i == n // 2 + 20:
             for d in (a, b):
-                d._s[IMU.S_READY] = 1
+                d._s[_READY] = 1
         ra = a.poll()
         rb = b.poll()
         if (ra != rb or list(a._s) != list(b._s) or list(a.quat) != list(b.quat)

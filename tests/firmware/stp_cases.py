@@ -58,9 +58,8 @@ def run(a, b, n, before_b=None, names=None):
                 d.write_reg(S.XACTUAL, 0)
         if before_b is not None:
             before_b(b)
-        sa = a._s
-        qf = S.S_QF_RS if sa[S.S_PENDING] == S.RAMP_STAT else S.S_QF_DS
-        hits += sa[qf] == sa[S.S_FLAGS]
+        qf = a._qf_rs if a._pending == S.RAMP_STAT else a._qf_ds
+        hits += qf == a.flags
         a.poll()
         b.poll()
         if names is not None:

@@ -460,8 +460,8 @@ def test_quiet_reply_shortcut_changes_nothing():
     b = S.TMC5130(C.ScriptedSpi(99), C.Pin())
 
     def forget(d):
-        d._s[S.S_QF_RS] = -1           # the twin decodes every reply
-        d._s[S.S_QF_DS] = -1
+        d._s[S._NAMES.index("_qf_rs")] = -1    # the twin decodes every reply
+        d._s[S._NAMES.index("_qf_ds")] = -1
 
     bad, hits = C.run(a, b, 20000, forget, names=_STATE)
     assert hits > 2000, hits                        # the shortcut was taken often
