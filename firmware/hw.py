@@ -98,6 +98,8 @@ _FB_CUE_STATE_ACTIVE = const(3)
 _FB_CUE_STATE_STATIC = const(4)
 _IMU_F_NOT_READY = const(1)
 _IMU_F_STALE = const(8)
+_IMU_S_FLAGS = const(0)
+_IMU_S_PITCH = const(5)
 _L_M_BATTERY_PCT = const(13)
 _L_M_BATT_TEMP = const(15)
 _L_M_DRV_POS_L = const(7)
@@ -149,6 +151,8 @@ _SD_I_TIME_MS = const(1)
 _SD_I_TORQUE_CMD_L = const(13)
 _SD_I_TORQUE_CMD_R = const(14)
 _STP_F_OTPW = const(8)
+_STP_S_LOCK = const(0)
+_STP_S_FLAGS = const(1)
 _STP_LOCKED = const(2)
 _STP_LOCKING = const(1)
 _STP_LOCK_FAULT = const(4)
@@ -169,8 +173,6 @@ _SV_SF_KNEE_LOCK_L = const(0x2000)
 _SV_SF_KNEE_WARN = const(0x20000)
 _SV_SF_LOG = const(0x40000)
 _SV_SF_PILOT = const(0x80000)
-_SV_WARN_SHIFT = const(15)     # supervisor faults_word(): the record's faults field (log())
-_SV_FIRST_SHIFT = const(26)
 
 
 # The log record's fields copied from meas[] and out[] (record index, source index), as bytes;
@@ -211,7 +213,7 @@ _LOG_MAP = _LOG_FROM_MEAS + bytes([_LOG_FROM_OUT[i] | (0x80 if i & 1 else 0)
 
 
 # Summary bits held between their slots (each group's verdict from its last slot), words of
-# DriverHw._hs: drive_fold ORs them into the tick's flags together with the drives' bits.
+# DriverHw._hs: drive_fold_plain ORs them into the tick's flags together with the drives' bits.
 HS_IMU = const(0)            # SF_IMU | SF_IMU_EVENT from the last IMU slot
 HS_SLOW = const(1)           # SF_LOG | SF_PILOT | SF_BATT_* from the last slow slot
 HS_KENC_SF = const(2)        # SF_KNEE_ENC_L / _R from each knee encoder's last slot
@@ -226,7 +228,8 @@ _RF_FOLD = const(4)          # shift from a read bit to its fold bit
 
 
 def drive_fold_plain(meas, st, hs, dflags):
-    """The plain twin of kernels.drive_fold, the tick's every-tick glue in one call: the drive
+    """read_fold_plain's last step (kernels.read_fold has it written out; the kernel of its
+    own went in 10.15, unused since 10.13), the tick's every-tick glue: the drive
     feedback (CanMaster._st: velocity, position, torque of both drives) into meas[], and the
     summary bits: the held words hs[HS_*], bus-off and the CAN warnings from the master's
     flags `dflags`, and per drive link (CAN.SUM_LINK leg flags, a power state other than
@@ -331,6 +334,8 @@ def _check_copies():
         (_FB_CUE_STATE_STATIC, FB.CUE_STATE_STATIC),
         (_IMU_F_NOT_READY, IMU.F_NOT_READY),
         (_IMU_F_STALE, IMU.F_STALE),
+        (_IMU_S_FLAGS, IMU.S_FLAGS),
+        (_IMU_S_PITCH, IMU.S_PITCH),
         (_L_M_BATTERY_PCT, L.M_BATTERY_PCT),
         (_L_M_BATT_TEMP, L.M_BATT_TEMP),
         (_L_M_DRV_POS_L, L.M_DRV_POS_L),
@@ -382,6 +387,8 @@ def _check_copies():
         (_SD_I_TORQUE_CMD_L, SD.I_TORQUE_CMD_L),
         (_SD_I_TORQUE_CMD_R, SD.I_TORQUE_CMD_R),
         (_STP_F_OTPW, STP.F_OTPW),
+        (_STP_S_LOCK, STP.S_LOCK),
+        (_STP_S_FLAGS, STP.S_FLAGS),
         (_STP_LOCKED, STP.LOCKED),
         (_STP_LOCKING, STP.LOCKING),
         (_STP_LOCK_FAULT, STP.LOCK_FAULT),
@@ -402,8 +409,6 @@ def _check_copies():
         (_SV_SF_KNEE_WARN, SV.SF_KNEE_WARN),
         (_SV_SF_LOG, SV.SF_LOG),
         (_SV_SF_PILOT, SV.SF_PILOT),
-        (_SV_WARN_SHIFT, SV.WARN_SHIFT),
-        (_SV_FIRST_SHIFT, SV.FIRST_SHIFT),
     ):
         if copy != orig:
             raise ImportError("hw: a local constant copy is out of date")
@@ -430,7 +435,7 @@ class DriverHw:
         self._slot = SLOT_FRAME - 1    # slot of the last tick (SLOTS); the first tick is 0
         self._hs = array("i", [0] * HS_WORDS)   # summary bits held between their slots
         self._hs[HS_IMU] = _SV_SF_IMU
-        imu.poll_ms = _HALF_FRAME      # the IMU is polled every 5 ms: its ages count ms
+        imu.set_poll_ms(_HALF_FRAME)   # the IMU is polled every 5 ms: its ages count ms
         for i in range(4):
             # DIAG frames (every DIAG_PERIOD reads) spread over different ticks, the hips'
             # in the free slot (_DIAG_STAGGER)
@@ -455,7 +460,6 @@ class DriverHw:
         # bound methods stored once: the tick must not create them
         self._drive_tick = drives.tick
         self._sd_append = sdlog.append
-        self._imu_poll = imu.poll
         self._pop = None
         self._link_tick = None
         self._ev_src = self            # whose last_event the log record takes (set_link)
@@ -478,6 +482,16 @@ class DriverHw:
         t.append(drives._st)
         self._rf_tab = tuple(t)
         self._read_fold = _K.read_fold or read_fold_plain
+        # the clutches' poll kernel and its arguments (state array, reply buffer, bus tuple,
+        # quiet replies) per clutch, made once: read() calls the kernel itself
+        t = []
+        for k in knees:
+            t += [k._s, k._r, k._bus, k._q]
+        self._kn = tuple(t)
+        self._stp_poll = STP.stp_poll
+        # the same for the IMU's poll (mpu9250.imu_poll)
+        self._ik = (imu._s, imu._r3, imu._bus, imu._rp)
+        self._imu_k = IMU.imu_poll
 
     def set_link(self, link):
         """The BLE link (a BleLink: the pilot's events, its tick, the app handler's link).
@@ -524,10 +538,15 @@ class DriverHw:
         # --- the one slot of this tick (SLOTS); the knee encoders' reads are read_fold's ---
         mask = _RF_HIPS
         if half == SLOT_IMU:
-            self._imu_poll()
-            imu = self.imu
-            meas[_L_M_PITCH] = imu.pitch_mdeg
-            imf = imu.flags
+            # the IMU's poll kernel (mpu9250.imu_poll: its poll() without the method call);
+            # below 0 it asks for the FIFO reset's writes, which poll_reset() does
+            ik = self._ik
+            ims = ik[0]
+            r = self._imu_k(ims, ik[1], ik[2], ik[3])
+            if r < 0:
+                self.imu.poll_reset(r)
+            meas[_L_M_PITCH] = ims[_IMU_S_PITCH]
+            imf = ims[_IMU_S_FLAGS]
             f = 0
             if imf & (_IMU_F_STALE | _IMU_F_NOT_READY):
                 f = _SV_SF_IMU
@@ -578,33 +597,40 @@ class DriverHw:
         # --- knee clutches: every tick while one moves (its lock state machine counts move
         # time in polls), at rest once per frame in its own slot; the lock state every tick ---
         # (the two legs written out: no loop, the per-leg bits folded into constants; the
-        # moving states are the odd ones, LOCKING 1 and UNLOCKING 3 (_check_copies); poll()
-        # returns the new lock state; a clutch's flags are 0 unless something is wrong)
-        knees = self.knees
+        # moving states are the odd ones, LOCKING 1 and UNLOCKING 3 (_check_copies); the poll
+        # kernel (stepper.stp_poll, the driver's poll() without its method call) returns the
+        # new lock state, or < 0 for the homing writes, which poll() does; the lock state and
+        # flags are words of the driver's state array; a clutch's flags are 0 unless something
+        # is wrong)
+        kn = self._kn
         locked = 0
-        k = knees[0]
-        st = k.lock_state
+        ks = kn[0]
+        st = ks[_STP_S_LOCK]
         if st & 1 or slot == SLOT_CLUTCH_L:
-            st = k.poll()
+            st = self._stp_poll(ks, kn[1], kn[2], kn[3])
+            if st < 0:
+                st = self.knees[0].poll()      # (re-referencing after homing: writes)
         if st == _STP_LOCKED:
             locked = 1
         elif st == _STP_LOCK_FAULT:
             flags |= _SV_SF_KNEE_LOCK_L
-        kf = k.flags
+        kf = ks[_STP_S_FLAGS]
         if kf:
             if kf & _STP_DRV:
                 flags |= _SV_SF_KNEE_DRV_L
             if kf & _STP_F_OTPW:
                 flags |= _SV_SF_KNEE_WARN
-        k = knees[1]
-        st = k.lock_state
+        ks = kn[4]
+        st = ks[_STP_S_LOCK]
         if st & 1 or slot == SLOT_CLUTCH_R:
-            st = k.poll()
+            st = self._stp_poll(ks, kn[5], kn[6], kn[7])
+            if st < 0:
+                st = self.knees[1].poll()
         if st == _STP_LOCKED:
             locked |= 2
         elif st == _STP_LOCK_FAULT:
             flags |= _SV_SF_KNEE_LOCK_L << 1
-        kf = k.flags
+        kf = ks[_STP_S_FLAGS]
         if kf:
             if kf & _STP_DRV:
                 flags |= _SV_SF_KNEE_DRV_L << 1
@@ -626,27 +652,27 @@ class DriverHw:
         # legs written out.)  The lock state after the command goes into the log record here:
         # log() comes next in every tick (loop.py), so it does not read both clutches again.
         kc = out[_L_O_KNEE_CMD]
-        knees = self.knees
+        kn = self._kn
         r = self.rec
-        k = knees[0]
-        st = k.lock_state
+        ks = kn[0]
+        st = ks[_STP_S_LOCK]
         if kc & 1:
             if st == _STP_UNLOCKED or st == _STP_UNLOCKING:
-                k.lock()
-                st = k.lock_state
+                self.knees[0].lock()
+                st = ks[_STP_S_LOCK]
         elif st == _STP_LOCKED or st == _STP_LOCKING:
-            k.unlock()
-            st = k.lock_state
+            self.knees[0].unlock()
+            st = ks[_STP_S_LOCK]
         r[_SD_I_KNEE_LOCK_L] = st
-        k = knees[1]
-        st = k.lock_state
+        ks = kn[4]
+        st = ks[_STP_S_LOCK]
         if kc & 2:
             if st == _STP_UNLOCKED or st == _STP_UNLOCKING:
-                k.lock()
-                st = k.lock_state
+                self.knees[1].lock()
+                st = ks[_STP_S_LOCK]
         elif st == _STP_LOCKED or st == _STP_LOCKING:
-            k.unlock()
-            st = k.lock_state
+            self.knees[1].unlock()
+            st = ks[_STP_S_LOCK]
         r[_SD_I_KNEE_LOCK_R] = st
         cue = self.cue
         if cue is not None:
@@ -680,10 +706,8 @@ class DriverHw:
         r[_SD_I_EVENT] = e
         if e:
             es.last_event = 0
-        # supervisor faults_word() written out (docs/safety.md "Log word"): no call per tick
-        sup = loop.sup
-        r[_SD_I_FAULTS] = (sup.trips | (sup.warn_seen << _SV_WARN_SHIFT)
-                           | (sup.first_code << _SV_FIRST_SHIFT))
+        # supervisor faults_word() (docs/safety.md "Log word"), which it keeps in log_word
+        r[_SD_I_FAULTS] = loop.sup.log_word
         r[_SD_I_PARAM_SEQ] = loop.running_seq
         # the 17 measurement and output fields gathered from meas[] / out[] and the record
         # stored in the SD ring (its block opened and closed there): one kernel call.  0: a

@@ -1068,35 +1068,6 @@ def sd_put(ring: ptr8, t: ptr32, rec: ptr32, src) -> int:
     t[0] = b
     return 2
 # ---- end i13log ---------------------------------------------------------------------------
-# ---- i13glue: DriverHw.read glue (docs/performance.md 10.10) ------------------------------
-@micropython.viper
-def drive_fold(meas: ptr32, st: ptr32, hs: ptr32, dflags: int) -> int:
-    # firmware/hw.py drive_fold_plain step for step: the drive feedback from CanMaster._st
-    # (S_VEL 10, S_POS 8, S_TQ 4; two words each) into meas[] (M_HIP_VEL_L 5, M_DRV_POS_L 7,
-    # M_DRV_TQ_L 9; bit copies, sign does not matter), the held summary words hs[0..1] and the
-    # drives' summary bits.  The words tested (leg flags, power state 0..8, TPDO age saturated
-    # at 2**30 - 1) are >= 0, so ptr32's zero- or sign-extension gives the same value.
-    meas[5] = st[10]
-    meas[6] = st[11]
-    meas[7] = st[8]
-    meas[8] = st[9]
-    meas[9] = st[4]
-    meas[10] = st[5]
-    f = hs[0] | hs[1]
-    if dflags & 0x0001:                  # CAN F_BUS_OFF
-        f |= 0x0800                      # SF_BUS_OFF
-    if dflags & 0x2000A:                 # CAN.SUM_WARN
-        f |= 0x1000                      # SF_CAN_WARN
-    leg = 0
-    while leg < 2:
-        lf = st[16 + leg]                # S_LF
-        if (lf & 0x0404) != 0 or st[2 + leg] != 4 or st[12 + leg] > 5:   # SUM_LINK, S_PS, S_AGE
-            f |= 0x0080 << leg           # SF_DRIVE_LINK_L / _R
-        if (lf & 0x0210) != 0:           # CAN.SUM_FAULT
-            f |= 0x0200 << leg           # SF_DRIVE_FAULT_L / _R
-        leg += 1
-    return f
-# ---- end i13glue -----------------------------------------------------------------------
 # ---- i13: read_fold, the encoders and the summary bits of DriverHw.read (10.13) ---------
 @micropython.viper
 def read_fold(meas: ptr32, tab, mask: int, hs: ptr32) -> int:
@@ -1108,8 +1079,9 @@ def read_fold(meas: ptr32, tab, mask: int, hs: ptr32) -> int:
     # returns -1 - i (R_FULL, no frame sent) or -5 - i (R_BAD_WORD, the word in rx): Python
     # finishes that read and calls again without the bits <= i.  Then the fold: angles into
     # meas[0..3] (M_HIP_L.. M_KNEE_R), the encoder summary bits (hips SF_HIP_ENC_*, knees held
-    # in hs[2] = HS_KENC_SF, their events in hs[3] = HS_KENC_EV, SF_ENC_EVENT), and drive_fold
-    # (above) written out, with the master's flags in hs[4] (HS_DFLAGS).  Returns the bits.
+    # in hs[2] = HS_KENC_SF, their events in hs[3] = HS_KENC_EV, SF_ENC_EVENT), and
+    # hw.drive_fold_plain written out, with the master's flags in hs[4] (HS_DFLAGS).  Returns
+    # the bits.
     i = 0
     while i < 4:
         if mask & (1 << i):
@@ -1549,6 +1521,335 @@ def dmp_pitch(r: ptr8, mount: int, q: ptr32, nd: ptr32) -> int:
         return 180000
     return a
 # ---- end i13 dmp_pitch --------------------------------------------------------------------
+# ---- i13 gate_eval (docs/performance.md 10.15) ---------------------------------------------
+@micropython.viper
+def gate_eval(meas: ptr32, g: ptr32, k: ptr32, tab: ptr32) -> int:
+    # firmware/control/knee_gate.py gate_eval_plain step for step: g = the lengths (G_*: thigh,
+    # shank, foot, torso CoM, mm), k = the results (K_*: ankle x 0-1, lowest z 2-3, CoM x 4,
+    # share 5-6, lift 7-8) and this kernel's scratch from K_SCRATCH = 9: the nine angles whose
+    # sines the kinematics use (pitch; per leg thigh, shank and their complements for the
+    # cosines), turned into sines in place by knee_gate.sin_q15 over tab (its _SIN table,
+    # 0..90 deg, all >= 0).  Signed words are sign-extended as in spline_sample.  Returns the
+    # feet-up bits.
+    h = 1
+    h <<= 31
+    pitch = (meas[4] ^ h) - h
+    k[9] = pitch
+    leg = 0
+    while leg < 2:
+        at = ((meas[leg] ^ h) - h) - pitch
+        ash = at - ((meas[2 + leg] ^ h) - h)
+        b = 10 + leg * 4
+        k[b] = at
+        k[b + 1] = ash
+        k[b + 2] = 90000 - at
+        k[b + 3] = 90000 - ash
+        leg += 1
+    j = 9
+    while j < 18:
+        a = (k[j] ^ h) - h
+        a = (a + 180000) % 360000 - 180000
+        neg = 0
+        if a < 0:
+            a = 0 - a
+            neg = 1
+        if a > 90000:
+            a = 180000 - a
+        i = a // 1000
+        if i >= 90:
+            sn = tab[90]
+        else:
+            s0 = tab[i]
+            sn = s0 + (tab[i + 1] - s0) * (a - i * 1000) // 1000
+        if neg:
+            sn = 0 - sn
+        k[j] = sn
+        j += 1
+    lt = g[0]
+    ls = g[1]
+    heel = g[2] * 220 // 1000
+    toe = g[2] - heel
+    com = 678 * ((g[3] * ((k[9] ^ h) - h)) >> 15)
+    ax0 = 0
+    ax1 = 0
+    lz0 = 0
+    lz1 = 0
+    leg = 0
+    while leg < 2:
+        b = 10 + leg * 4
+        st = (k[b] ^ h) - h
+        ss = (k[b + 1] ^ h) - h
+        kx = (lt * st) >> 15
+        kz = 0 - ((lt * ((k[b + 2] ^ h) - h)) >> 15)
+        ax = kx + ((ls * ss) >> 15)
+        az = kz - ((ls * ((k[b + 3] ^ h) - h)) >> 15)
+        k[leg] = ax
+        tz = az + ((toe * ss) >> 15)
+        hz = az - ((heel * ss) >> 15)
+        lz = hz
+        if tz < hz:
+            lz = tz
+        k[2 + leg] = lz
+        if leg == 0:
+            ax0 = ax
+            lz0 = lz
+        else:
+            ax1 = ax
+            lz1 = lz
+        com += 100 * ((lt * 433 // 1000 * st) >> 15)
+        com += 61 * (kx + ((ls * 606 // 1000 * ss) >> 15))
+        leg += 1
+    com_x = com // 1000
+    k[4] = com_x
+    d = ax0 - ax1
+    up = 0
+    lift = lz0 - lz1
+    k[7] = lift
+    if lift >= 5:
+        up = 1
+    lift = lz1 - lz0
+    k[8] = lift
+    if lift >= 5:
+        up |= 2
+    if d >= 80 or d <= -80:
+        sh = (com_x - ax1) * 1000 // d
+        if sh < 0:
+            sh = 0
+        elif sh > 1000:
+            sh = 1000
+        k[5] = sh
+        sh = (com_x - ax0) * 1000 // (0 - d)
+        if sh < 0:
+            sh = 0
+        elif sh > 1000:
+            sh = 1000
+        k[6] = sh
+    else:
+        k[5] = 500
+        k[6] = 500
+    return up
+# ---- end i13 gate_eval --------------------------------------------------------------------
+# ---- i13 stp_poll (docs/performance.md 10.15) ----------------------------------------------
+@micropython.viper
+def stp_poll(s: ptr32, r: ptr8, bus, q: ptr8) -> int:
+    # firmware/drivers/stepper.py poll_plain step for step, with decode_plain, stall_plain and
+    # fault_plain written out; the state words (S_*), the registers and every bit are named
+    # there.  bus = (cs, write_readinto, RAMP_STAT datagram, DRV_STATUS datagram, r as an
+    # object).  S_PENDING and the two S_QF_* words may be -1: sign-extended as in
+    # spline_sample.  Returns the lock state, or -1 (R_HOMING).
+    h = 1
+    h <<= 31
+    if s[16] >= 2:
+        return -1
+    nxt = s[14]
+    cs = bus[0]
+    cs(0)
+    if nxt == 0x35:
+        s[14] = 0x6F
+        bus[1](bus[2], bus[4])
+    else:
+        s[14] = 0x35
+        bus[1](bus[3], bus[4])
+    cs(1)
+    s[10] = (s[10] + 1) & 0x3FFFFFFF
+    answered = (s[13] ^ h) - h
+    s[13] = nxt
+    o = 0
+    qf = 18
+    if answered == 0x6F:
+        o = 5
+        qf = 19
+    quiet = 0
+    if ((answered == 0x35 or answered == 0x6F) and s[1] == (s[qf] ^ h) - h and r[0] == q[o]
+            and r[1] == q[o + 1] and r[2] == q[o + 2] and r[3] == q[o + 3] and r[4] == q[o + 4]):
+        s[3] = r[0]
+    else:
+        # the decode (decode_plain)
+        stall = 0
+        st = r[0]
+        allzero = 0
+        bad = 0
+        if st == 0xFF or st == 0:
+            if st == 0xFF and r[1] == 0xFF and r[2] == 0xFF and r[3] == 0xFF and r[4] == 0xFF:
+                bad = 1
+            if st == 0 and r[1] == 0 and r[2] == 0 and r[3] == 0 and r[4] == 0:
+                allzero = 1
+                if answered == 0x6F:
+                    bad = 1
+        if bad:
+            s[11] = (s[11] + 1) & 0x3FFFFFFF
+            if s[12] < 1000:
+                s[12] = s[12] + 1
+            if s[12] >= 2:
+                s[1] = s[1] | 0x100
+                s[2] = s[2] | 0x100
+        else:
+            f = s[1]
+            if allzero == 0:
+                s[12] = 0
+                f &= ~0x100
+            s[3] = st
+            f = (f & ~3) | (st & 3)
+            quiet = 1 - allzero
+            if answered == 0x35:
+                s[1] = f
+                s[2] = s[2] | f
+                rs = (r[3] << 8) | r[4]
+                s[4] = rs
+                if rs & 0x40:
+                    stall = 1
+                    quiet = 0
+            elif answered == 0x6F:
+                hi = r[1]
+                s[5] = hi
+                s[6] = r[2] & 0x1F
+                s[7] = ((r[3] & 0x03) << 8) | r[4]
+                f = (f & ~0x7C) | ((hi & 0x1E) << 1)
+                if hi & 0x60:
+                    f |= 0x40
+                s[1] = f
+                s[2] = s[2] | f
+                if hi & 1:
+                    quiet = 0
+                    if s[0] == 1 or s[0] == 3:
+                        stall = 1
+            else:
+                s[1] = f
+                s[2] = s[2] | f
+        if stall:
+            # stall_plain
+            if s[16] == 1:
+                s[16] = 2
+            elif s[16] == 0 and (s[0] == 1 or s[0] == 3):
+                s[22] = s[22] + 1
+                s[1] = s[1] | 0x80
+                s[2] = s[2] | 0x80
+                s[20] = 0
+                s[16] = 0
+                if s[0] != 4:
+                    s[0] = 4
+                    s[23] = s[23] + 1
+        if answered == 0x35 or answered == 0x6F:
+            if quiet:
+                q[o] = r[0]
+                q[o + 1] = r[1]
+                q[o + 2] = r[2]
+                q[o + 3] = r[3]
+                q[o + 4] = r[4]
+                s[qf] = s[1]
+            else:
+                s[18] = -1
+                s[19] = -1
+        else:
+            s[18] = -1
+            s[19] = -1
+    ls = s[0]
+    fault = 0
+    if s[1] & 0x137:
+        fault = 1
+    elif ls & 1:
+        m = s[8] + 1
+        s[8] = m
+        if s[15] > 0:
+            s[15] = s[15] - 1
+        elif (s[3] & 0x20) and s[12] == 0:
+            if s[16] == 1:
+                s[1] = s[1] | 0x800
+                s[2] = s[2] | 0x800
+                fault = 1
+            else:
+                if ls == 1:
+                    ls = 2
+                else:
+                    ls = 0
+                s[0] = ls
+                s[9] = m
+                return ls
+        if fault == 0:
+            limit = s[17]
+            if s[16] == 1:
+                limit = limit + limit
+            if m > limit:
+                s[21] = s[21] + 1
+                s[1] = s[1] | 0x200
+                s[2] = s[2] | 0x200
+                fault = 1
+    if fault:
+        # fault_plain
+        s[20] = 0
+        s[16] = 0
+        if s[0] != 4:
+            s[0] = 4
+            s[23] = s[23] + 1
+        return s[0]
+    return ls
+# ---- end i13 stp_poll ---------------------------------------------------------------------
+# ---- i13 imu_poll (docs/performance.md 10.15) ----------------------------------------------
+@micropython.viper
+def imu_poll(s: ptr32, r3: ptr8, bus, rp) -> int:
+    # firmware/drivers/mpu9250.py poll_plain step for step, no_packet_plain written out; the
+    # state words (S_*), bus = (cs, write_readinto, count command, r3, burst command, rp,
+    # dmp_pitch, quat, nd, register command, register reply) and the bits are named there
+    # (STALE_MS 50, _AGE_CAP 0x3FFFFFF, F_STALE 8, F_OVERFLOW 0x10, F_CORRUPT 0x20,
+    # F_MISALIGNED 0x40, _EVENTS 0x70, PITCH_BAD -(2**30 - 1)).  Every word is >= 0 but the
+    # pitch, which is only written.  Returns 1, 0, -1 (R_RESET_DONE) or -2 (R_RESET).
+    nopk = 0
+    if s[1] == 0:
+        nopk = 1
+    elif s[2] > 0:
+        rl = s[2] - s[3]
+        s[2] = rl
+        if rl <= 0:
+            return -1
+        nopk = 1
+    if nopk == 0:
+        cs = bus[0]
+        wr = bus[1]
+        cs(0)
+        wr(bus[2], bus[3])
+        cs(1)
+        n = ((r3[1] & 0x1F) << 8) | r3[2]
+        s[4] = n
+        if n > 512:
+            t = ptr8(bus[9])
+            t[0] = 0xBA
+            t[1] = 0
+            cs(0)
+            wr(bus[9], bus[10])
+            cs(1)
+            r2 = ptr8(bus[10])
+            if r2[1] & 0x10:
+                s[8] = s[8] + 1
+                s[0] = s[0] | 0x10
+                return -2
+        if n < 28:
+            nopk = 1
+        elif n % 28:
+            s[10] = s[10] + 1
+            s[0] = s[0] | 0x40
+            return -2
+    if nopk:
+        a = s[7]
+        if a < 0x3FFFFFF:
+            a += s[3]
+            s[7] = a
+        if a > 50:
+            s[0] = s[0] | 8
+        return 0
+    cs(0)
+    wr(bus[4], bus[5])
+    cs(1)
+    p = int(bus[6](bus[5], s[12], bus[7], bus[8]))
+    if p == -1073741823:
+        s[9] = s[9] + 1
+        s[0] = s[0] | 0x20
+        return -2
+    s[5] = p
+    s[6] = s[6] + 1
+    s[7] = 0
+    s[0] = s[0] & ~0x78
+    return 1
+# ---- end i13 imu_poll ---------------------------------------------------------------------
 """
 
 parity_even = None    # viper kernels, or None where the runtime has no native emitter
@@ -1565,10 +1866,12 @@ sup_pre = None
 sup_post = None
 enc_read = None
 sd_put = None       # i13log (10.11)
-drive_fold = None
 read_fold = None    # 10.13
 can_tick = None
 dmp_pitch = None
+gate_eval = None    # 10.15
+stp_poll = None
+imu_poll = None
 
 if HAVE_VIPER:
     try:
@@ -1597,8 +1900,10 @@ if HAVE_VIPER:
     sup_post = _ns["sup_post"]
     enc_read = _ns["enc_read"]
     sd_put = _ns["sd_put"]          # i13log (10.11)
-    drive_fold = _ns["drive_fold"]
     read_fold = _ns["read_fold"]
     can_tick = _ns["can_tick"]
     dmp_pitch = _ns["dmp_pitch"]
+    gate_eval = _ns["gate_eval"]
+    stp_poll = _ns["stp_poll"]
+    imu_poll = _ns["imu_poll"]
     _ns = None
