@@ -10,8 +10,8 @@ from host_tools import paramfile
 FILES = sorted((pathlib.Path(__file__).resolve().parents[2] / "params").glob("*.toml"))
 
 
-def test_there_are_parameter_files():
-    assert FILES
+# (params/ is empty since the eighth session: the small-pilot file's one change, time to max
+# flexion 40 %, became the default, docs/bench.md s.8; nothing measured serves the larger classes)
 
 
 @pytest.mark.parametrize("path", FILES, ids=[p.name for p in FILES])
