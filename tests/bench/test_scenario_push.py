@@ -32,7 +32,9 @@ def test_scenario_pushes_go_through_the_host_link_and_report_what_it_saw(tmp_pat
     ok, bad = [p["result"] for p in rep["app"]["pushes"]]
     # the first: the whole user sequence, each request answered once, seqs +1 per request
     names = [e["request"] for e in ok["exchanges"]]
-    assert names == ["GET_INFO", "GET_PARAMS 0..54", "GET_PARAMS 55..62", "GET_AUTH",
+    # (GET_PARAMS in pieces of 55, protocol.MAX_GET_COUNT; the table has firmware.params.N_PARAMS
+    # rows, 67 since the eighth session)
+    assert names == ["GET_INFO", "GET_PARAMS 0..54", "GET_PARAMS 55..66", "GET_AUTH",
                      "SET_PARAMS chunk 1/2", "SET_PARAMS chunk 2/2"]
     seqs = [e["seq"] for e in ok["exchanges"]]
     assert seqs == [(seqs[0] + i) & 0xFF for i in range(len(seqs))]

@@ -45,7 +45,14 @@ def test_no_fall_and_a_safe_end(runs, case):
         # a documented safe path: the gate kept a loaded knee locked and tripped, or the
         # supervisor stopped a walk whose hips could not follow (tracking, docs/safety.md);
         # FAULT holds the posture, and the run watched it for a fall afterwards (above)
-        assert set(r["trips"]) & {"knee_guard", "tracking"}, r["trips"]
+        # A heavy pilot resting in static split stance after a start or lift timeout whose hips
+        # stay saturated there for 3 s (T_TORQUE; after the stand-up and the first step their
+        # I^2t limit is below peak, docs/safety.md "Thermal derating") is the campaign's known
+        # safe end for 84-95 kg pilots too (docs/bench.md s.8): FAULT holds with the PD.
+        safe = {"knee_guard", "tracking"}
+        if r["fault_from"] == "static_split_stance" and r["lift_timeouts"] + r["start_timeouts"]:
+            safe.add("torque")
+        assert set(r["trips"]) & safe, (r["trips"], r["fault_from"])
     elif r["final_state"] == "static_split_stance":
         # the other ones: a back foot that did not lift ended the walk in static split stance,
         # or a walk-on press there found the back leg still loaded; both knees locked
