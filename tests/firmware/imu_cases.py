@@ -8,20 +8,21 @@
 from firmware.drivers import mpu9250 as IMU
 from hil_bench.stand_ins.stub_hw import imu_packet
 
+try:
+    from tests.firmware.lcg import Lcg
+except ImportError:      # the emulated boards import the case modules from their own folder
+    from lcg import Lcg
+
 _PKT = imu_packet(5000)
 _READY = IMU._NAMES.index("ready")
 _COUNTS = (0, 0, 28, 28, 28, 56, 27, 40, 0, 28, 560, 1008, 600, 28, 3, 28)
 
 
 class ScriptedSpi:
-    """write_readinto answers from an LCG (both drivers see the same)."""
+    """write_readinto answers from the cases' LCG (both drivers see the same)."""
 
     def __init__(self, seed):
-        self.s = seed
-
-    def _next(self):
-        self.s = (self.s * 1103515245 + 12345) & 0x7FFFFFFF
-        return self.s >> 8
+        self._next = Lcg(seed).u16
 
     def write_readinto(self, w, r):
         a = w[0]
